@@ -1,0 +1,3 @@
+from iamappo.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,243 @@
+"""Configuration of the FMA (Formation, Monitoring, pursuit Avoidance) task."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+Team = tuple[int, ...]
+
+
+class ConfigError(ValueError):
+    """A configuration value is impossible; the message names the field and what is allowed."""
+
+
+def _default_teams() -> tuple[tuple[Team, ...], ...]:
+    return ((tuple(range(8)),), ((0, 1, 2, 3), (4, 5, 6, 7)))
+
+
+@dataclasses.dataclass(frozen=True)
+class FMAConfig:
+    """Every parameter of the FMA task. Defaults: the paper's Table II, else docs/assumptions.md.
+
+    Per-formation fields (``max_speeds``, ``division_intervals``, ``template_radii``, ``teams``)
+    are aligned with ``formations``: entry k belongs to formation size ``formations[k]``.
+    """
+
+    num_agents: int = 8
+    """N, the number of agents in the swarm."""
+    formations: tuple[int, ...] = (8, 4)
+    """C, the formation sizes: formation c splits the swarm into N/c groups of c agents."""
+    teams: tuple[tuple[Team, ...], ...] = dataclasses.field(default_factory=_default_teams)
+    """Teammate matrix M^C: for each formation, a partition of the agent indices into groups."""
+    comm_range: float = 2.0
+    """delta_com (m): j is a neighbour of i iff ||p_i - p_j|| < comm_range."""
+    target_radius: float = 8.0
+    """r_T (m): radius of the target area, a disc at the origin."""
+    episode_length: int = 200
+    """T: steps per episode; the episode is truncated (never terminated) after T steps."""
+    max_speeds: tuple[float, ...] = (0.5, 1.2)
+    """Max speed (m/s) of an agent in each formation: v_unite for F8, v_split for F4."""
+    adversary_speed: float = 0.6
+    """v_adversary (m/s)."""
+    adversary_policy: str = "chase_center"
+    """Name of a registered adversary policy (``iamappo.env.ADVERSARY_POLICIES``)."""
+    division_intervals: tuple[tuple[float, float], ...] = ((2.8, math.inf), (0.0, 2.8))
+    """delta_safe^c = [min, max) (m) of the central division rule, eq. (central control)."""
+    evasion_radius: float = 1.2
+    """delta_safe (m) of the evasion reward: agent i collides iff ||p_i - p_e|| < evasion_radius."""
+    k_f: float = 1.0
+    """Formation penalty coefficient, eq. (rform)."""
+    k_a: float = 0.3
+    """Target-area penalty coefficient."""
+    k_e: float = 20.0
+    """Evasion penalty per colliding agent, eq. (reward sum)."""
+    phi_f: float = 0.75
+    """Formation tolerance varphi_f (m): Hausdorff errors below it cost nothing."""
+    alpha: float = 0.5
+    """Exponent rate (1/m) of the target-area penalty k_a * exp(alpha * ||p_i||)."""
+    phi_m: float = 100.0
+    """Cap on each agent's target-area penalty (our reading of the paper's undefined varphi_m)."""
+    template_radii: tuple[float, ...] = (1.0, 0.7)
+    """Circumradius (m) of each formation's template, a regular c-gon centred at the origin."""
+    dt: float = 0.1
+    """Integration step (s)."""
+    damping: float = 0.25
+    """MPE velocity damping per step."""
+    mass: float = 1.0
+    """Agent mass (kg)."""
+    accel_gain: float = 4.0
+    """Force (N) per unit action per axis (m/s^2 at mass 1); actions are clipped to [-1, 1]."""
+    contacts: bool = False
+    """Whether agents push each other with MPE's soft contact force."""
+    agent_radius: float = 0.05
+    """Agent radius (m), used only with ``contacts``."""
+    contact_force: float = 100.0
+    """MPE contact force scale (N), used only with ``contacts``."""
+    contact_margin: float = 1e-3
+    """MPE contact softness (m), used only with ``contacts``."""
+    initial_formation: int = 8
+    """Pattern every agent holds at reset."""
+    init_center_radius: float = 1.0
+    """The swarm centre starts uniformly in a disc of this radius (m) at the origin."""
+    init_jitter: float = 0.1
+    """Std (m) of Gaussian noise on each agent's initial slot of the F_N template."""
+    adversary_init_distance: tuple[float, float] = (5.0, 7.0)
+    """The adversary starts at a uniform angle, [min, max) metres from the swarm centre."""
+
+    def __post_init__(self) -> None:
+        for name in ("formations", "max_speeds", "template_radii", "adversary_init_distance"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        object.__setattr__(
+            self, "division_intervals", tuple(tuple(iv) for iv in self.division_intervals)
+        )
+        object.__setattr__(
+            self, "teams", tuple(tuple(tuple(g) for g in groups) for groups in self.teams)
+        )
+        self._validate()
+
+    # ---- derived sizes ----
+    @property
+    def num_formations(self) -> int:
+        return len(self.formations)
+
+    @property
+    def max_teammates(self) -> int:
+        """Teammate slots in the pi_s observation: max(C) - 1."""
+        return max(self.formations) - 1
+
+    @property
+    def own_obs_dim(self) -> int:
+        """o_i^- = [p_i, v_i, p_e]."""
+        return 6
+
+    @property
+    def local_obs_dim(self) -> int:
+        """o_i = [o_i^-, (p_j, v_j) for every other agent j], zeroed where j is out of range."""
+        return self.own_obs_dim + 4 * (self.num_agents - 1)
+
+    @property
+    def team_obs_dim(self) -> int:
+        """h'_i = [o_i^-, (p_j, v_j) for each teammate], zero-padded to ``max_teammates`` slots."""
+        return self.own_obs_dim + 4 * self.max_teammates
+
+    @property
+    def state_dim(self) -> int:
+        """s = [(p_i, v_i) for every agent, p_e, v_e]."""
+        return 4 * self.num_agents + 4
+
+    # ---- I/O ----
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested lists/floats, suitable for YAML and JSON."""
+
+        def plain(x: Any) -> Any:
+            return [plain(e) for e in x] if isinstance(x, tuple) else x
+
+        return {f.name: plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> FMAConfig:
+        """Build from a mapping; unknown keys are an error."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(
+                f"unknown FMAConfig field(s) {unknown}; valid fields are: {sorted(known)}"
+            )
+        return cls(**data)
+
+    def to_yaml(self, path: str | Path) -> None:
+        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> FMAConfig:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{path}: expected a mapping of FMAConfig fields, got {type(data)}")
+        return cls.from_dict(data)
+
+    def replace(self, **changes: Any) -> FMAConfig:
+        """A copy with some fields changed (validated again)."""
+        return self.from_dict({**self.to_dict(), **changes})
+
+    def formation_index(self, size: int) -> int:
+        """Index k of formation size ``size`` in ``formations``."""
+        if size not in self.formations:
+            raise ConfigError(f"formation {size} is not in formations={self.formations}")
+        return self.formations.index(size)
+
+    # ---- validation ----
+    def _validate(self) -> None:
+        from iamappo.env.adversary import ADVERSARY_POLICIES
+
+        def need(ok: bool, field: str, allowed: str) -> None:
+            if not ok:
+                raise ConfigError(f"FMAConfig.{field}={getattr(self, field)!r}: {allowed}")
+
+        need(self.num_agents >= 1, "num_agents", "must be >= 1")
+        need(len(self.formations) >= 1, "formations", "must list at least one formation size")
+        need(
+            len(set(self.formations)) == len(self.formations),
+            "formations",
+            "each formation size may appear once",
+        )
+        for c in self.formations:
+            need(
+                1 <= c <= self.num_agents and self.num_agents % c == 0,
+                "formations",
+                f"each size must divide num_agents={self.num_agents} (got {c})",
+            )
+        per_formation = ("max_speeds", "division_intervals", "template_radii", "teams")
+        for name in per_formation:
+            need(
+                len(getattr(self, name)) == len(self.formations),
+                name,
+                f"needs one entry per formation in formations={self.formations}",
+            )
+        for k, (c, groups) in enumerate(zip(self.formations, self.teams, strict=True)):
+            members = sorted(a for g in groups for a in g)
+            need(
+                members == list(range(self.num_agents)) and all(len(g) == c for g in groups),
+                "teams",
+                f"entry {k} must partition agents 0..{self.num_agents - 1} into groups of {c}",
+            )
+        for name in ("comm_range", "target_radius", "adversary_speed", "dt", "mass"):
+            need(getattr(self, name) > 0, name, "must be > 0")
+        for name in ("evasion_radius", "k_f", "k_a", "k_e", "phi_f", "phi_m", "alpha"):
+            need(getattr(self, name) >= 0, name, "must be >= 0")
+        for name in ("accel_gain", "init_center_radius", "init_jitter", "agent_radius"):
+            need(getattr(self, name) >= 0, name, "must be >= 0")
+        for name in ("contact_force", "contact_margin"):
+            need(getattr(self, name) > 0, name, "must be > 0")
+        need(0 <= self.damping < 1, "damping", "must be in [0, 1)")
+        need(self.episode_length >= 1, "episode_length", "must be >= 1")
+        need(all(v > 0 for v in self.max_speeds), "max_speeds", "every speed must be > 0")
+        need(all(r >= 0 for r in self.template_radii), "template_radii", "radii must be >= 0")
+        need(
+            self.adversary_policy in ADVERSARY_POLICIES,
+            "adversary_policy",
+            f"must be one of {sorted(ADVERSARY_POLICIES)} (or register one with "
+            "iamappo.env.register_adversary)",
+        )
+        need(
+            self.initial_formation in self.formations,
+            "initial_formation",
+            f"must be one of formations={self.formations}",
+        )
+        lo, hi = self.adversary_init_distance if len(self.adversary_init_distance) == 2 else (1, 0)
+        need(0 <= lo < hi, "adversary_init_distance", "must be [min, max) with 0 <= min < max")
+        intervals = sorted(self.division_intervals)
+        need(
+            all(len(iv) == 2 and iv[0] < iv[1] for iv in intervals)
+            and intervals[0][0] == 0
+            and intervals[-1][1] == math.inf
+            and all(a[1] == b[0] for a, b in itertools.pairwise(intervals)),
+            "division_intervals",
+            "the [min, max) intervals must tile [0, inf) without gaps or overlaps",
+        )

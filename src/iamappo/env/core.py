@@ -1,0 +1,367 @@
+"""The FMA task as pure batched tensor functions: ``state, action, pattern -> state, outputs``.
+
+Every function works on B parallel episodes at once; agents are a tensor axis, never a loop.
+Shapes: B envs, N agents, K formations, G groups over all formations (sum of N/c), S = max(C)-1
+teammate slots.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import TypeVar
+
+import torch
+
+from iamappo.env.adversary import ADVERSARY_POLICIES
+from iamappo.env.config import FMAConfig
+from iamappo.geometry import hausdorff, pairwise_distance, regular_polygon, square_distance
+
+T = TypeVar("T")
+
+
+def _map(fn, *items: T) -> T:
+    """Apply ``fn`` field-wise across dataclasses of tensors of one type."""
+    first = items[0]
+    return type(first)(
+        **{f.name: fn(*(getattr(x, f.name) for x in items)) for f in dataclasses.fields(first)}
+    )
+
+
+def _where(mask: torch.Tensor, a: T, b: T) -> T:
+    """Field-wise ``where(mask, a, b)`` with ``mask [B]`` broadcast over trailing dims."""
+
+    def pick(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return torch.where(mask.view(-1, *([1] * (x.dim() - 1))), x, y)
+
+    return _map(pick, a, b)
+
+
+@dataclasses.dataclass
+class FMAState:
+    """Everything that evolves in B parallel episodes."""
+
+    p: torch.Tensor  # [B, N, 2] agent positions (m)
+    v: torch.Tensor  # [B, N, 2] agent velocities (m/s)
+    p_e: torch.Tensor  # [B, 2] adversary position (m)
+    v_e: torch.Tensor  # [B, 2] adversary velocity (m/s)
+    pattern: torch.Tensor  # [B, N] long, formation size each agent held in the last step
+    t: torch.Tensor  # [B] long, steps taken in the current episode
+    episode_return: torch.Tensor  # [B] sum of R(t) so far this episode
+    episode_terms: torch.Tensor  # [B, 4] sums of (R_f, R_a, R_e, R_at) so far
+    episode_events: (
+        torch.Tensor
+    )  # [B, 4] sums of (collisions, disconnections, out_of_area, switches)
+    episode_neighbours: torch.Tensor  # [B] sum over steps and agents of |xi_i(t)|
+
+
+@dataclasses.dataclass
+class Observation:
+    """What the agents and the critic see of a state."""
+
+    own: torch.Tensor  # [B, N, 6] o_i^- = [p_i, v_i, p_e]
+    local: (
+        torch.Tensor
+    )  # [B, N, 6 + 4(N-1)] o_i: own + (p_j, v_j) of all j != i, zero if j not in xi_i
+    local_mask: torch.Tensor  # [B, N, N-1] bool, slot j of o_i holds a neighbour
+    team: torch.Tensor  # [B, N, 6 + 4S] h'_i: own + (p_j, v_j) of teammates, zero if out of range
+    team_mask: torch.Tensor  # [B, N, S] bool, teammate slot holds a teammate within delta_com
+    team_lost: torch.Tensor  # [B, N, S] bool, teammate exists but is beyond delta_com (zeroed)
+    state: torch.Tensor  # [B, 4N + 4] global state s = [(p_i, v_i)_i, p_e, v_e]
+    neighbours: torch.Tensor  # [B, N, N] bool, xi: ||p_i - p_j|| < delta_com, j != i
+
+
+@dataclasses.dataclass
+class RewardTerms:
+    """Per-step reward terms; ``total`` = R(t) = R_f + R_a + R_e (R_at is kept apart for AT)."""
+
+    total: torch.Tensor  # [B]
+    formation: torch.Tensor  # [B] R_f
+    area: torch.Tensor  # [B] R_a
+    evasion: torch.Tensor  # [B] R_e
+    alternative: torch.Tensor  # [B] R_at, eq. (vf)
+
+
+@dataclasses.dataclass
+class Events:
+    """Per-step event counts."""
+
+    collisions: torch.Tensor  # [B] agents within evasion_radius of the adversary
+    disconnections: torch.Tensor  # [B] (agent, teammate) slots with the teammate out of delta_com
+    out_of_area: torch.Tensor  # [B] agents with ||p_i|| > r_T
+    switches: torch.Tensor  # [B] agents whose pattern differs from the previous step's
+
+
+class Tables:
+    """Config-derived index tensors on one device (built once per env)."""
+
+    def __init__(self, config: FMAConfig, device: torch.device | str = "cpu") -> None:
+        n, s = config.num_agents, config.max_teammates
+        self.formations = torch.tensor(config.formations, device=device)  # [K]
+        self.max_speed = torch.tensor(config.max_speeds, device=device)  # [K]
+        size_to_index = torch.full((max(config.formations) + 1,), -1, dtype=torch.long)
+        for k, c in enumerate(config.formations):
+            size_to_index[c] = k
+        self.size_to_index = size_to_index.to(device)  # [max(C)+1], -1 where not a formation
+        teammates = torch.full((config.num_formations, n, s), n, dtype=torch.long)
+        group_id = torch.empty((config.num_formations, n), dtype=torch.long)
+        team_weights = torch.zeros(config.num_formations, n, n)
+        slot = torch.empty(config.num_formations, n, 2)
+        members, templates, offset = [], [], 0
+        for k, groups in enumerate(config.teams):
+            template = regular_polygon(config.formations[k], config.template_radii[k])
+            for g, team in enumerate(groups):
+                for rank, i in enumerate(team):
+                    others = [j for j in team if j != i]
+                    teammates[k, i, : len(others)] = torch.tensor(others, dtype=torch.long)
+                    group_id[k, i] = offset + g
+                    team_weights[k, i, list(team)] = 1.0 / len(team)
+                    slot[k, i] = template[rank]
+            offset += len(groups)
+            members.append(torch.tensor(groups, dtype=torch.long, device=device))  # [G_k, c_k]
+            templates.append(template.to(device))  # [c_k, 2]
+        self.teammates = teammates.to(device)  # [K, N, S], padded with N
+        self.group_id = group_id.to(device)  # [K, N]
+        self.team_weights = team_weights.to(device)  # [K, N, N], row i averages i's group
+        self.slot = slot.to(device)  # [K, N, 2], template vertex of agent i (rank in its team)
+        lo, hi = zip(*config.division_intervals, strict=True)
+        self.interval_lo = torch.tensor(lo, device=device)  # [K]
+        self.interval_hi = torch.tensor(hi, device=device)  # [K]
+        self.members = members
+        self.templates = templates
+        self.num_groups = offset
+
+    def pattern_index(self, pattern: torch.Tensor) -> torch.Tensor:
+        """Formation index k ``[B, N]`` of formation sizes ``pattern [B, N]``."""
+        return self.size_to_index[pattern]
+
+    def group_centre(self, p: torch.Tensor, pattern: torch.Tensor) -> torch.Tensor:
+        """Centre ``[B, N, 2]`` of each agent's group {i} U m_i^c under ``pattern [B, N]``."""
+        n = p.shape[-2]
+        weights = self.team_weights[self.pattern_index(pattern), torch.arange(n, device=p.device)]
+        return weights @ p
+
+
+def initial_state(
+    config: FMAConfig, tables: Tables, num_envs: int, generator: torch.Generator
+) -> FMAState:
+    """Sample B initial states: a jittered initial formation near the origin, a distant pursuer."""
+    dev = tables.formations.device
+
+    def rand(*shape: int) -> torch.Tensor:
+        return torch.rand(*shape, generator=generator, device=dev)
+
+    def polar(radius: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+        return torch.stack([radius * angle.cos(), radius * angle.sin()], dim=-1)
+
+    b, n = num_envs, config.num_agents
+    center = polar(config.init_center_radius * rand(b).sqrt(), 2 * math.pi * rand(b))  # [B, 2]
+    k0 = config.formation_index(config.initial_formation)
+    groups = tables.members[k0]  # [G, c]
+    ring = config.template_radii[k0] * 2.0 if len(groups) > 1 else 0.0
+    group_offsets = regular_polygon(len(groups), ring).to(dev)  # [G, 2], groups side by side
+    slots = tables.slot[k0].clone()
+    slots[groups] += group_offsets[:, None]
+    noise = torch.randn(b, n, 2, generator=generator, device=dev) * config.init_jitter
+    p = center[:, None] + slots[None] + noise
+    lo, hi = config.adversary_init_distance
+    p_e = center + polar(lo + (hi - lo) * rand(b), 2 * math.pi * rand(b))
+    zeros = torch.zeros(b, device=dev)
+    return FMAState(
+        p=p,
+        v=torch.zeros_like(p),
+        p_e=p_e,
+        v_e=torch.zeros_like(p_e),
+        pattern=torch.full((b, n), config.initial_formation, dtype=torch.long, device=dev),
+        t=torch.zeros(b, dtype=torch.long, device=dev),
+        episode_return=zeros,
+        episode_terms=zeros[:, None].repeat(1, 4),
+        episode_events=zeros[:, None].repeat(1, 4),
+        episode_neighbours=zeros.clone(),
+    )
+
+
+def contact_forces(config: FMAConfig, p: torch.Tensor) -> torch.Tensor:
+    """MPE soft contact force ``[B, N, 2]`` on each agent from all others (N)."""
+    delta = p.unsqueeze(-2) - p.unsqueeze(-3)  # [B, N, N, 2], p_i - p_j
+    dist = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
+    k = config.contact_margin
+    penetration = k * torch.nn.functional.softplus(-(dist - 2 * config.agent_radius) / k)
+    force = config.contact_force * penetration * delta / dist.clamp_min(1e-12)
+    return force.sum(dim=-2)
+
+
+def physics_step(
+    config: FMAConfig, tables: Tables, state: FMAState, action: torch.Tensor, kidx: torch.Tensor
+) -> tuple[torch.Tensor, ...]:
+    """Move agents (MPE integration) and the adversary for one dt; returns (p, v, p_e, v_e)."""
+    force = action.clamp(-1.0, 1.0) * config.accel_gain  # [B, N, 2]
+    if config.contacts:
+        force = force + contact_forces(config, state.p)
+    v = state.v * (1.0 - config.damping) + force / config.mass * config.dt
+    speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    v_max = tables.max_speed[kidx].unsqueeze(-1)  # [B, N, 1], each agent's own pattern
+    v = torch.where(speed > v_max, v / speed.clamp_min(1e-12) * v_max, v)
+    p = state.p + v * config.dt
+    # adversary: simultaneous move toward the point its policy picks, without overshoot
+    heading = ADVERSARY_POLICIES[config.adversary_policy](state.p, state.p_e) - state.p_e
+    gap = torch.linalg.vector_norm(heading, dim=-1, keepdim=True)
+    travel = gap.clamp(max=config.adversary_speed * config.dt)
+    v_e = heading / gap.clamp_min(1e-12) * travel / config.dt
+    return p, v, state.p_e + v_e * config.dt, v_e
+
+
+def off_diagonal(x: torch.Tensor) -> torch.Tensor:
+    """``[B, N, N, ...] -> [B, N, N-1, ...]``: row i keeps the entries j != i in index order."""
+    b, n = x.shape[:2]
+    rest = x.shape[3:]
+    flat = x.reshape(b, n * n, *rest)[:, 1:].reshape(b, n - 1, n + 1, *rest)
+    return flat[:, :, :n].reshape(b, n, n - 1, *rest)
+
+
+def observe(config: FMAConfig, tables: Tables, state: FMAState) -> Observation:
+    """Observations of ``state`` with teammates taken from ``state.pattern``."""
+    b, n = state.p.shape[:2]
+    pv = torch.cat([state.p, state.v], dim=-1)  # [B, N, 4]
+    neighbours = square_distance(state.p, state.p) < config.comm_range**2
+    neighbours.diagonal(dim1=1, dim2=2).fill_(False)
+    local_mask = off_diagonal(neighbours)
+    local = torch.empty(b, n, config.local_obs_dim, device=pv.device)
+    local[..., :4] = pv
+    local[..., 4:6] = state.p_e.unsqueeze(1)
+    others = off_diagonal(pv.unsqueeze(1).expand(b, n, n, 4))  # [B, N, N-1, 4], j != i
+    torch.mul(others, local_mask.unsqueeze(-1), out=local[..., 6:].view(b, n, n - 1, 4))
+    own = local[..., :6]
+    team = torch.empty(b, n, config.team_obs_dim, device=pv.device)
+    team[..., :6] = own
+    team_mask, team_lost = team_slots(
+        tables, state.pattern, pv, neighbours, out=team[..., 6:].view(b, n, -1, 4)
+    )
+    return Observation(
+        own=own,
+        local=local,
+        local_mask=local_mask,
+        team=team,
+        team_mask=team_mask,
+        team_lost=team_lost,
+        state=torch.cat([pv.flatten(1), state.p_e, state.v_e], dim=-1),
+        neighbours=neighbours,
+    )
+
+
+def team_slots(
+    tables: Tables,
+    pattern: torch.Tensor,
+    pv: torch.Tensor,
+    neighbours: torch.Tensor,
+    out: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Write teammates' (p, v) under ``pattern [B, N]`` into ``out [B, N, S, 4]``.
+
+    Returns (in-range mask, lost mask), both ``[B, N, S]``. A slot is *lost* when the teammate
+    exists but is beyond delta_com: it is zeroed and counts as a disconnection.
+    """
+    b, n = pattern.shape
+    s = tables.teammates.shape[-1]
+    row = tables.pattern_index(pattern) * n + torch.arange(n, device=pv.device)
+    tidx = tables.teammates.view(-1, s).index_select(0, row.view(-1)).view(b, n, s)
+    exists = tidx < n  # padded slots point at the extra column/row N
+    in_range = torch.nn.functional.pad(neighbours, (0, 1)).gather(2, tidx)
+    mask = exists & in_range
+    rows = (tidx + (torch.arange(b, device=pv.device) * (n + 1)).view(b, 1, 1)).view(-1)
+    pv_pad = torch.nn.functional.pad(pv, (0, 0, 0, 1)).view(-1, 4)  # row N of each env is zero
+    torch.mul(pv_pad.index_select(0, rows).view(b, n, s, 4), mask.unsqueeze(-1), out=out)
+    return mask, exists & ~in_range
+
+
+def group_geometry(
+    tables: Tables, p: torch.Tensor, kidx: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Groups of the teammate matrix under per-agent formation indices ``kidx [B, N]``.
+
+    Returns (present [B, G] bool, centre [B, G, 2], Hausdorff error [B, G]). A group exists iff at
+    least one agent chose it: agent i with pattern c belongs to {i} U m_i^c, so agents that disagree
+    give overlapping groups, and each existing group counts once.
+    """
+    b, n = kidx.shape
+    centres, errors = [], []
+    for members, template in zip(tables.members, tables.templates, strict=True):
+        pos = p.index_select(1, members.view(-1)).view(b, *members.shape, 2)  # [B, G_k, c_k, 2]
+        centre = pos.mean(dim=-2)
+        centres.append(centre)
+        errors.append(hausdorff(pos - centre.unsqueeze(-2), template))
+    gid = tables.group_id.view(-1).index_select(
+        0, (kidx * n + torch.arange(n, device=p.device)).view(-1)
+    )
+    present = torch.zeros(b, tables.num_groups, dtype=torch.bool, device=p.device)
+    present.scatter_(1, gid.view(b, n), True)
+    return present, torch.cat(centres, dim=1), torch.cat(errors, dim=1)
+
+
+def rewards_and_events(
+    config: FMAConfig,
+    tables: Tables,
+    state: FMAState,
+    obs: Observation,
+    prev_pattern: torch.Tensor,
+) -> tuple[RewardTerms, Events]:
+    """R(t) and its terms, and the event counts, of the post-step ``state``."""
+    kidx = tables.pattern_index(state.pattern)
+    present, centre, error = group_geometry(tables, state.p, kidx)
+    # eq. (rform), per existing group, summed
+    r_f = -config.k_f * (present * (error - config.phi_f).clamp_min(0.0)).sum(-1)
+    # target area: -k_a exp(alpha ||p_i||) outside r_T, each capped at phi_m
+    radius = torch.linalg.vector_norm(state.p, dim=-1)
+    outside = radius > config.target_radius
+    penalty = (config.k_a * torch.exp(config.alpha * radius)).clamp(max=config.phi_m)
+    r_a = -(penalty * outside).sum(-1)
+    # eq. (reward sum): agents within delta_safe of the adversary
+    to_adversary = square_distance(state.p, state.p_e.unsqueeze(1)).squeeze(-1)
+    collisions = (to_adversary < config.evasion_radius**2).sum(-1)
+    r_e = -config.k_e * collisions
+    # eq. (vf): - sum over ordered pairs of distinct existing groups of centre distances
+    pair = present.unsqueeze(-1) & present.unsqueeze(-2)
+    r_at = -(pairwise_distance(centre) * pair).sum((-1, -2))
+    rewards = RewardTerms(
+        total=r_f + r_a + r_e, formation=r_f, area=r_a, evasion=r_e, alternative=r_at
+    )
+    events = Events(
+        collisions=collisions,
+        disconnections=obs.team_lost.sum((-1, -2)),
+        out_of_area=outside.sum(-1),
+        switches=(state.pattern != prev_pattern).sum(-1),
+    )
+    return rewards, events
+
+
+def step(
+    config: FMAConfig,
+    tables: Tables,
+    state: FMAState,
+    action: torch.Tensor,
+    pattern: torch.Tensor,
+) -> tuple[FMAState, Observation, RewardTerms, Events]:
+    """One step of B episodes: agents act under ``pattern`` (speed limit, groups), then reward.
+
+    Args:
+        action: ``[B, N, 2]`` accelerations in [-1, 1] (clipped) times ``accel_gain``.
+        pattern: ``[B, N]`` formation size each agent holds for this step.
+
+    Returns:
+        The post-step state (with ``pattern`` and the episode sums updated), its observation,
+        the reward terms and the event counts of the step.
+    """
+    pattern = pattern.long()
+    p, v, p_e, v_e = physics_step(config, tables, state, action, tables.pattern_index(pattern))
+    moved = dataclasses.replace(state, p=p, v=v, p_e=p_e, v_e=v_e, pattern=pattern, t=state.t + 1)
+    obs = observe(config, tables, moved)
+    rewards, events = rewards_and_events(config, tables, moved, obs, state.pattern)
+    moved.episode_return = state.episode_return + rewards.total
+    moved.episode_terms = state.episode_terms + torch.stack(
+        [rewards.formation, rewards.area, rewards.evasion, rewards.alternative], dim=-1
+    )
+    moved.episode_events = state.episode_events + torch.stack(
+        [events.collisions, events.disconnections, events.out_of_area, events.switches], dim=-1
+    )
+    moved.episode_neighbours = state.episode_neighbours + obs.neighbours.sum((-1, -2))
+    return moved, obs, rewards, events
