@@ -18,6 +18,12 @@ def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return dx.square_().add_(dy.square_())
 
 
+def norm(x: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
+    """Euclidean norm ``[...]`` (or ``[..., 1]`` with ``keepdim``) of vectors ``[..., 2]``."""
+    out = (x[..., 0].square() + x[..., 1].square()).sqrt_()
+    return out.unsqueeze(-1) if keepdim else out
+
+
 def pairwise_distance(points: torch.Tensor) -> torch.Tensor:
     """Euclidean distances ``[..., n, n]`` between all points of ``[..., n, 2]``."""
     return square_distance(points, points).sqrt_()

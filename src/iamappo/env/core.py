@@ -15,7 +15,7 @@ import torch
 
 from iamappo.env.adversary import ADVERSARY_POLICIES
 from iamappo.env.config import FMAConfig
-from iamappo.geometry import hausdorff, pairwise_distance, regular_polygon, square_distance
+from iamappo.geometry import hausdorff, norm, pairwise_distance, regular_polygon, square_distance
 
 T = TypeVar("T")
 
@@ -128,6 +128,7 @@ class Tables:
         self.interval_lo = torch.tensor(lo, device=device)  # [K]
         self.interval_hi = torch.tensor(hi, device=device)  # [K]
         self.members = members
+        self.members_in_order = [bool((m.view(-1).cpu() == torch.arange(n)).all()) for m in members]
         self.templates = templates
         self.num_groups = offset
 
@@ -199,13 +200,13 @@ def physics_step(
     if config.contacts:
         force = force + contact_forces(config, state.p)
     v = state.v * (1.0 - config.damping) + force / config.mass * config.dt
-    speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    speed = norm(v, keepdim=True)
     v_max = tables.max_speed[kidx].unsqueeze(-1)  # [B, N, 1], each agent's own pattern
     v = torch.where(speed > v_max, v / speed.clamp_min(1e-12) * v_max, v)
     p = state.p + v * config.dt
     # adversary: simultaneous move toward the point its policy picks, without overshoot
     heading = ADVERSARY_POLICIES[config.adversary_policy](state.p, state.p_e) - state.p_e
-    gap = torch.linalg.vector_norm(heading, dim=-1, keepdim=True)
+    gap = norm(heading, keepdim=True)
     travel = gap.clamp(max=config.adversary_speed * config.dt)
     v_e = heading / gap.clamp_min(1e-12) * travel / config.dt
     return p, v, state.p_e + v_e * config.dt, v_e
@@ -219,59 +220,56 @@ def off_diagonal(x: torch.Tensor) -> torch.Tensor:
     return flat[:, :, :n].reshape(b, n, n - 1, *rest)
 
 
-def observe(config: FMAConfig, tables: Tables, state: FMAState) -> Observation:
-    """Observations of ``state`` with teammates taken from ``state.pattern``."""
+def observe(
+    config: FMAConfig, tables: Tables, state: FMAState, kidx: torch.Tensor | None = None
+) -> Observation:
+    """Observations of ``state`` with teammates taken from ``state.pattern``.
+
+    ``kidx [B, N]``, the formation index of ``state.pattern``, is recomputed when not given.
+    """
+    # layouts are assembled with cat of contiguous parts: writes into strided slices of a
+    # [B, N, 34] buffer are several times slower on CPU
     b, n = state.p.shape[:2]
+    kidx = tables.pattern_index(state.pattern) if kidx is None else kidx
     pv = torch.cat([state.p, state.v], dim=-1)  # [B, N, 4]
+    own = torch.cat([pv, state.p_e.unsqueeze(1).expand(b, n, 2)], dim=-1)  # [B, N, 6]
     neighbours = square_distance(state.p, state.p) < config.comm_range**2
     neighbours.diagonal(dim1=1, dim2=2).fill_(False)
     local_mask = off_diagonal(neighbours)
-    local = torch.empty(b, n, config.local_obs_dim, device=pv.device)
-    local[..., :4] = pv
-    local[..., 4:6] = state.p_e.unsqueeze(1)
     others = off_diagonal(pv.unsqueeze(1).expand(b, n, n, 4))  # [B, N, N-1, 4], j != i
-    torch.mul(others, local_mask.unsqueeze(-1), out=local[..., 6:].view(b, n, n - 1, 4))
-    own = local[..., :6]
-    team = torch.empty(b, n, config.team_obs_dim, device=pv.device)
-    team[..., :6] = own
-    team_mask, team_lost = team_slots(
-        tables, state.pattern, pv, neighbours, out=team[..., 6:].view(b, n, -1, 4)
-    )
+    heard = others * local_mask.unsqueeze(-1)
+    team, team_mask, team_lost = team_slots(tables, kidx, pv, neighbours)
     return Observation(
         own=own,
-        local=local,
+        local=torch.cat([own, heard.view(b, n, -1)], dim=-1),
         local_mask=local_mask,
-        team=team,
+        team=torch.cat([own, team.view(b, n, -1)], dim=-1),
         team_mask=team_mask,
         team_lost=team_lost,
-        state=torch.cat([pv.flatten(1), state.p_e, state.v_e], dim=-1),
+        state=torch.cat([pv.view(b, -1), state.p_e, state.v_e], dim=-1),
         neighbours=neighbours,
     )
 
 
 def team_slots(
-    tables: Tables,
-    pattern: torch.Tensor,
-    pv: torch.Tensor,
-    neighbours: torch.Tensor,
-    out: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Write teammates' (p, v) under ``pattern [B, N]`` into ``out [B, N, S, 4]``.
+    tables: Tables, kidx: torch.Tensor, pv: torch.Tensor, neighbours: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Teammates' (p, v) ``[B, N, S, 4]`` under formation indices ``kidx [B, N]``.
 
-    Returns (in-range mask, lost mask), both ``[B, N, S]``. A slot is *lost* when the teammate
-    exists but is beyond delta_com: it is zeroed and counts as a disconnection.
+    Returns (slots, in-range mask, lost mask), the masks ``[B, N, S]``. A slot is *lost* when the
+    teammate exists but is beyond delta_com: it is zeroed and counts as a disconnection.
     """
-    b, n = pattern.shape
+    b, n = kidx.shape
     s = tables.teammates.shape[-1]
-    row = tables.pattern_index(pattern) * n + torch.arange(n, device=pv.device)
+    row = kidx * n + torch.arange(n, device=pv.device)
     tidx = tables.teammates.view(-1, s).index_select(0, row.view(-1)).view(b, n, s)
     exists = tidx < n  # padded slots point at the extra column/row N
     in_range = torch.nn.functional.pad(neighbours, (0, 1)).gather(2, tidx)
     mask = exists & in_range
     rows = (tidx + (torch.arange(b, device=pv.device) * (n + 1)).view(b, 1, 1)).view(-1)
     pv_pad = torch.nn.functional.pad(pv, (0, 0, 0, 1)).view(-1, 4)  # row N of each env is zero
-    torch.mul(pv_pad.index_select(0, rows).view(b, n, s, 4), mask.unsqueeze(-1), out=out)
-    return mask, exists & ~in_range
+    slots = pv_pad.index_select(0, rows).view(b, n, s, 4) * mask.unsqueeze(-1)
+    return slots, mask, exists & ~in_range
 
 
 def group_geometry(
@@ -285,8 +283,12 @@ def group_geometry(
     """
     b, n = kidx.shape
     centres, errors = [], []
-    for members, template in zip(tables.members, tables.templates, strict=True):
-        pos = p.index_select(1, members.view(-1)).view(b, *members.shape, 2)  # [B, G_k, c_k, 2]
+    formations = zip(tables.members, tables.members_in_order, tables.templates, strict=True)
+    for members, in_order, template in formations:
+        if in_order:  # teams are 0..c-1, c..2c-1, ...: a view, no copy
+            pos = p.view(b, *members.shape, 2)  # [B, G_k, c_k, 2]
+        else:
+            pos = p.index_select(1, members.view(-1)).view(b, *members.shape, 2)
         centre = pos.mean(dim=-2)
         centres.append(centre)
         errors.append(hausdorff(pos - centre.unsqueeze(-2), template))
@@ -304,14 +306,18 @@ def rewards_and_events(
     state: FMAState,
     obs: Observation,
     prev_pattern: torch.Tensor,
+    kidx: torch.Tensor | None = None,
 ) -> tuple[RewardTerms, Events]:
-    """R(t) and its terms, and the event counts, of the post-step ``state``."""
-    kidx = tables.pattern_index(state.pattern)
+    """R(t) and its terms, and the event counts, of the post-step ``state``.
+
+    ``kidx [B, N]``, the formation index of ``state.pattern``, is recomputed when not given.
+    """
+    kidx = tables.pattern_index(state.pattern) if kidx is None else kidx
     present, centre, error = group_geometry(tables, state.p, kidx)
     # eq. (rform), per existing group, summed
     r_f = -config.k_f * (present * (error - config.phi_f).clamp_min(0.0)).sum(-1)
     # target area: -k_a exp(alpha ||p_i||) outside r_T, each capped at phi_m
-    radius = torch.linalg.vector_norm(state.p, dim=-1)
+    radius = norm(state.p)
     outside = radius > config.target_radius
     penalty = (config.k_a * torch.exp(config.alpha * radius)).clamp(max=config.phi_m)
     r_a = -(penalty * outside).sum(-1)
@@ -352,10 +358,11 @@ def step(
         the reward terms and the event counts of the step.
     """
     pattern = pattern.long()
-    p, v, p_e, v_e = physics_step(config, tables, state, action, tables.pattern_index(pattern))
+    kidx = tables.pattern_index(pattern)
+    p, v, p_e, v_e = physics_step(config, tables, state, action, kidx)
     moved = dataclasses.replace(state, p=p, v=v, p_e=p_e, v_e=v_e, pattern=pattern, t=state.t + 1)
-    obs = observe(config, tables, moved)
-    rewards, events = rewards_and_events(config, tables, moved, obs, state.pattern)
+    obs = observe(config, tables, moved, kidx)
+    rewards, events = rewards_and_events(config, tables, moved, obs, state.pattern, kidx)
     moved.episode_return = state.episode_return + rewards.total
     moved.episode_terms = state.episode_terms + torch.stack(
         [rewards.formation, rewards.area, rewards.evasion, rewards.alternative], dim=-1

@@ -109,13 +109,10 @@ class FMAEnv:
         Division rules decide the pattern after observing; this reshapes the current
         observation for their choice (paper: observation reshape).
         """
-        b, n = pattern.shape
-        team = torch.empty_like(self.obs.team)
-        team[..., :6] = self.obs.own
         pv = torch.cat([self.state.p, self.state.v], dim=-1)
-        out = team[..., 6:].view(b, n, -1, 4)
-        mask, _ = core.team_slots(self.tables, pattern.long(), pv, self.obs.neighbours, out=out)
-        return team, mask
+        kidx = self.tables.pattern_index(pattern.long())
+        slots, mask, _ = core.team_slots(self.tables, kidx, pv, self.obs.neighbours)
+        return torch.cat([self.obs.own, slots.flatten(2)], dim=-1), mask
 
     def render(self, env_index: int = 0) -> np.ndarray:
         """An RGB frame ``[H, W, 3]`` uint8 of env ``env_index``."""
