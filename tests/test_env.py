@@ -125,6 +125,12 @@ def test_bad_patterns_raise_clear_errors(pattern: torch.Tensor, message: str) ->
         env.step(torch.zeros(2, 8, 2), pattern)
 
 
+def test_observe_team_checks_the_pattern() -> None:
+    env = FMAEnv(num_envs=2)
+    with pytest.raises(ValueError, match=r"pattern: values \[3\]"):
+        env.observe_team(torch.full((2, 8), 3))
+
+
 def test_a_bad_step_does_not_change_the_state() -> None:
     env = FMAEnv(num_envs=2)
     before = env.state.p.clone()

@@ -61,7 +61,7 @@ def run_demo(
     episode = rollout(env, heuristic_policy, central_rule, seed=seed, record=True)
     index, both = pick_episode(episode.pattern, max(config.formations))
     frames = [
-        render_frame(config, env.tables, state, _Neighbours(neighbours), index)
+        render_frame(config, env.tables, state, neighbours, index)
         for state, neighbours in list(zip(episode.states, episode.neighbours, strict=True))[
             ::frame_every
         ]
@@ -78,13 +78,6 @@ def run_demo(
         table_iii=communication_table(config, episode),
         summary=summarise(episode),
     )
-
-
-@dataclasses.dataclass
-class _Neighbours:
-    """The part of an Observation the renderer reads."""
-
-    neighbours: torch.Tensor
 
 
 def summarise(episode: Episode) -> dict[str, float]:

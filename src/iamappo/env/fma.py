@@ -79,7 +79,8 @@ class FMAEnv:
         """Advance every env by one step; ``pattern=None`` keeps each agent's current pattern."""
         pattern = self.state.pattern if pattern is None else pattern
         if self.check_inputs:
-            self._check(action, pattern)
+            self._check_action(action)
+            self._check_pattern(pattern)
         state, obs, reward, events = core.step(
             self.config, self.tables, self.state, action, pattern
         )
@@ -109,6 +110,8 @@ class FMAEnv:
         Division rules decide the pattern after observing; this reshapes the current
         observation for their choice (paper: observation reshape).
         """
+        if self.check_inputs:
+            self._check_pattern(pattern)
         pv = torch.cat([self.state.p, self.state.v], dim=-1)
         kidx = self.tables.pattern_index(pattern.long())
         slots, mask, _ = core.team_slots(self.tables, kidx, pv, self.obs.neighbours)
@@ -118,9 +121,9 @@ class FMAEnv:
         """An RGB frame ``[H, W, 3]`` uint8 of env ``env_index``."""
         from iamappo.env.render import render_frame
 
-        return render_frame(self.config, self.tables, self.state, self.obs, env_index)
+        return render_frame(self.config, self.tables, self.state, self.obs.neighbours, env_index)
 
-    def _check(self, action: torch.Tensor, pattern: torch.Tensor) -> None:
+    def _check_action(self, action: torch.Tensor) -> None:
         b, n = self.num_envs, self.config.num_agents
         if not isinstance(action, torch.Tensor) or tuple(action.shape) != (b, n, 2):
             shape = tuple(action.shape) if isinstance(action, torch.Tensor) else type(action)
@@ -129,6 +132,9 @@ class FMAEnv:
             raise ValueError(f"action: expected a floating-point tensor, got {action.dtype}")
         if not bool(torch.isfinite(action).all()):
             raise ValueError("action: contains NaN or inf; check the policy's outputs")
+
+    def _check_pattern(self, pattern: torch.Tensor) -> None:
+        b, n = self.num_envs, self.config.num_agents
         if not isinstance(pattern, torch.Tensor) or tuple(pattern.shape) != (b, n):
             shape = tuple(pattern.shape) if isinstance(pattern, torch.Tensor) else type(pattern)
             raise ValueError(f"pattern: expected a tensor of shape {(b, n)}, got {shape}")

@@ -120,7 +120,7 @@ class FMAParallelEnv(ParallelEnv):
             from iamappo.env.render import render_frame
 
             state, obs = self._last
-            return render_frame(self.config, self._env.tables, state, obs)
+            return render_frame(self.config, self._env.tables, state, obs.neighbours)
         return self._env.render()
 
     def close(self) -> None:

@@ -9,7 +9,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 
 from iamappo.env.config import FMAConfig
-from iamappo.env.core import FMAState, Observation, Tables
+from iamappo.env.core import FMAState, Tables
 
 ZOOM_HALF_WIDTH = 3.0  # m, half the side of the zoomed panel
 GROUP_COLOURS = ("#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
@@ -19,12 +19,14 @@ def render_frame(
     config: FMAConfig,
     tables: Tables,
     state: FMAState,
-    obs: Observation,
+    neighbours: torch.Tensor,
     env_index: int = 0,
     title: str | None = None,
     size_px: int = 480,
 ) -> np.ndarray:
     """RGB ``[size_px, 2 * size_px, 3]`` uint8 image of env ``env_index``.
+
+    ``neighbours [B, N, N]`` are the communication links to draw (``Observation.neighbours``).
 
     Left: the whole target area; right: a zoom on the swarm. Both show the target area (grey
     disc), communication links between neighbours (thin grey), each existing group's template
@@ -37,7 +39,7 @@ def render_frame(
     kidx = tables.pattern_index(pattern)
     n = config.num_agents
     gid = tables.group_id[kidx[0], torch.arange(n, device=kidx.device)].cpu().numpy()
-    neighbours = obs.neighbours[env_index].cpu().numpy()
+    links = neighbours[env_index].cpu().numpy()
 
     t = int(state.t[env_index])
     patterns = "+".join(f"F{c}" for c in sorted({int(c) for c in pattern[0]}, reverse=True))
@@ -46,8 +48,8 @@ def render_frame(
     whole = fig.add_axes((0, 0, 0.5, 1))
     zoom = fig.add_axes((0.5, 0, 0.5, 1))
     lim = config.target_radius * 1.15
-    _draw(config, tables, whole, p, p_e, gid, neighbours, np.zeros(2), lim)
-    _draw(config, tables, zoom, p, p_e, gid, neighbours, p.mean(0), ZOOM_HALF_WIDTH)
+    _draw(config, tables, whole, p, p_e, gid, links, np.zeros(2), lim)
+    _draw(config, tables, zoom, p, p_e, gid, links, p.mean(0), ZOOM_HALF_WIDTH)
     whole.text(-lim * 0.97, lim * 0.9, title or f"t={t}  {patterns}", fontsize=10)
     zoom.text(
         0.03,
@@ -67,7 +69,7 @@ def _draw(
     p: np.ndarray,
     p_e: np.ndarray,
     gid: np.ndarray,
-    neighbours: np.ndarray,
+    links: np.ndarray,
     centre: np.ndarray,
     half_width: float,
 ) -> None:
@@ -78,7 +80,7 @@ def _draw(
     ax.set_yticks([])
     ax.add_patch(Circle((0, 0), config.target_radius, color="#eeeeee", zorder=0))
     ax.add_patch(Circle((0, 0), config.target_radius, fill=False, color="#999999", lw=1))
-    i, j = np.nonzero(np.triu(neighbours))
+    i, j = np.nonzero(np.triu(links))
     for a, b in zip(i, j, strict=True):
         ax.plot(*p[[a, b]].T, color="#bbbbbb", lw=0.6, zorder=1)
     for g in np.unique(gid):
