@@ -1,0 +1,113 @@
+"""Hyperparameters of the MAPPO trainer."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+from iamappo.env.config import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class MAPPOConfig:
+    """MAPPO with CTDE (paper eq. (MAPPO update)); defaults are those we ship for the teachers."""
+
+    num_envs: int = 128
+    """B, parallel envs collecting experience."""
+    rollout_steps: int = 25
+    """Steps per env per iteration; an iteration has B x rollout_steps env-steps."""
+    total_env_steps: int = 1_000_000
+    """Training budget in env-steps (B x steps over all iterations)."""
+    gamma: float = 0.8
+    """Discount (paper, Table II)."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_coef: float = 0.2
+    """PPO ratio clip epsilon."""
+    value_clip: float = 0.2
+    """Clip of the value change per update, in normalised value units (PPO2-style clipped loss)."""
+    ent_coef: float = 0.0
+    """Entropy bonus coefficient."""
+    actor_lr: float = 5e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 5e-4
+    """Adam learning rate of the critic."""
+    lr_schedule: str = "linear"
+    """``linear`` (decay to 0 over the budget) or ``constant``."""
+    update_epochs: int = 10
+    """Passes over each rollout."""
+    num_minibatches: int = 4
+    """Minibatches per pass, each of B x rollout_steps / num_minibatches steps (all N agents)."""
+    max_grad_norm: float = 10.0
+    """Gradient-norm clip, actor and critic separately."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden widths of actor and critic."""
+    init_log_std: float = -0.5
+    """Initial log std of the Gaussian policy."""
+    value_norm: bool = True
+    """Train the critic on returns normalised by their running mean and std."""
+    seed: int = 0
+    """Seed of the env, the action noise and the minibatch order."""
+    device: str = "cpu"
+    """Torch device."""
+    checkpoint_every: int = 20
+    """Iterations between checkpoints (the last iteration always saves)."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept on disk."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+
+        def need(ok: bool, field: str, allowed: str) -> None:
+            if not ok:
+                raise ConfigError(f"MAPPOConfig.{field}={getattr(self, field)!r}: {allowed}")
+
+        for name in ("num_envs", "rollout_steps", "update_epochs", "num_minibatches"):
+            need(getattr(self, name) >= 1, name, "must be >= 1")
+        for name in ("checkpoint_every", "keep_checkpoints", "total_env_steps"):
+            need(getattr(self, name) >= 1, name, "must be >= 1")
+        need(0 < self.gamma <= 1, "gamma", "must be in (0, 1]")
+        need(0 <= self.gae_lambda <= 1, "gae_lambda", "must be in [0, 1]")
+        for name in ("clip_coef", "value_clip", "actor_lr", "critic_lr", "max_grad_norm"):
+            need(getattr(self, name) > 0, name, "must be > 0")
+        need(self.ent_coef >= 0, "ent_coef", "must be >= 0")
+        need(self.lr_schedule in ("linear", "constant"), "lr_schedule", "'linear' or 'constant'")
+        need(
+            len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),
+            "hidden_sizes",
+            "at least one layer, widths >= 1",
+        )
+        need(
+            (self.num_envs * self.rollout_steps) % self.num_minibatches == 0,
+            "num_minibatches",
+            f"must divide num_envs x rollout_steps = {self.num_envs * self.rollout_steps}",
+        )
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def num_iterations(self) -> int:
+        """Iterations needed to spend ``total_env_steps`` (rounded up)."""
+        return -(-self.total_env_steps // self.steps_per_iteration)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+            for f in dataclasses.fields(self)
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MAPPOConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(
+                f"unknown MAPPOConfig field(s) {unknown}; valid fields are: {sorted(known)}"
+            )
+        return cls(**data)
+
+    def replace(self, **changes: Any) -> MAPPOConfig:
+        return self.from_dict({**self.to_dict(), **changes})

@@ -1,0 +1,409 @@
+"""The MAPPO trainer: collect rollouts on the batched env, then clipped-surrogate updates.
+
+One actor is shared by the homogeneous agents and sees h'_i (the teammate layout of its pattern);
+one centralised critic sees the global state s (CTDE). All agents share the reward, so the
+critic gives one value per env and every agent of an env shares its advantage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from iamappo.checkpoint import (
+    check_compatible,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from iamappo.division import DivisionRule
+from iamappo.env.config import FMAConfig
+from iamappo.env.core import FMAState, RewardTerms, observe
+from iamappo.env.fma import FMAEnv
+from iamappo.mappo.config import MAPPOConfig
+from iamappo.mappo.gae import compute_gae
+from iamappo.networks import Critic, GaussianActor
+from iamappo.runlog import RunLog
+
+log = logging.getLogger(__name__)
+
+RewardFn = Callable[[RewardTerms], torch.Tensor]
+
+EPISODE_COLUMNS = (
+    "episode/R",
+    "episode/R_f",
+    "episode/R_a",
+    "episode/R_e",
+    "episode/R_at",
+    "episode/collisions",
+    "episode/disconnections",
+    "episode/out_of_area",
+    "episode/switches",
+)
+UPDATE_COLUMNS = (
+    "loss/policy",
+    "loss/value",
+    "policy/entropy",
+    "policy/approx_kl",
+    "policy/clip_fraction",
+    "policy/std",
+    "value/explained_variance",
+    "lr/actor",
+    "time/env_steps_per_s",
+    "time/rollout_share",
+    "env_steps",
+)
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (e.g. a non-finite loss); the last good checkpoint is kept."""
+
+
+def total_reward(terms: RewardTerms) -> torch.Tensor:
+    """R(t), the paper's reward."""
+    return terms.total
+
+
+@dataclasses.dataclass
+class Task:
+    """What a MAPPO run optimises: who picks the pattern each step, and which reward."""
+
+    division: DivisionRule
+    reward: RewardFn = total_reward
+
+
+class RunningMeanStd(nn.Module):
+    """Running mean and variance of value targets (float64), for value normalisation."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("var", torch.ones((), dtype=torch.float64))
+        self.register_buffer("count", torch.full((), 1e-4, dtype=torch.float64))
+
+    def update(self, x: torch.Tensor) -> None:
+        x = x.detach().to(torch.float64).flatten()
+        batch_mean, batch_var, n = x.mean(), x.var(unbiased=False), x.numel()
+        delta = batch_mean - self.mean
+        total = self.count + n
+        self.mean += delta * n / total
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.var = m2 / total
+        self.count = total
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x - self.mean) / self.var.sqrt().clamp_min(1e-6)).to(x.dtype)
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x * self.var.sqrt().clamp_min(1e-6) + self.mean).to(x.dtype)
+
+
+@dataclasses.dataclass
+class Rollout:
+    """One iteration's experience; leading axes ``[T, B]``."""
+
+    obs: torch.Tensor  # [T, B, N, obs_dim] h'_i
+    state: torch.Tensor  # [T, B, state_dim] s
+    action: torch.Tensor  # [T, B, N, 2]
+    logp: torch.Tensor  # [T, B, N] log pi_old(a | o)
+    value: torch.Tensor  # [T, B] V_old(s), normalised units
+    reward: torch.Tensor  # [T, B]
+    next_value: torch.Tensor  # [T, B] bootstrap value after t (denormalised), 0 if terminated
+    done: torch.Tensor  # [T, B] bool
+
+
+class MAPPO:
+    """Everything that learns: actor, critic, their optimisers, the value normaliser, the RNGs."""
+
+    def __init__(self, obs_dim: int, state_dim: int, config: MAPPOConfig) -> None:
+        self.config = config
+        dev = torch.device(config.device)
+        torch.manual_seed(config.seed)
+        self.actor = GaussianActor(obs_dim, 2, config.hidden_sizes, config.init_log_std).to(dev)
+        self.critic = Critic(state_dim, config.hidden_sizes).to(dev)
+        self.value_norm = RunningMeanStd().to(dev)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5)
+        self.action_rng = torch.Generator(dev).manual_seed(config.seed + 1)
+        self.minibatch_rng = torch.Generator("cpu").manual_seed(config.seed + 2)
+
+    def values(self, state: torch.Tensor) -> torch.Tensor:
+        """Denormalised V(s) ``[...]``."""
+        v = self.critic(state)
+        return self.value_norm.denormalize(v) if self.config.value_norm else v
+
+    def set_progress(self, fraction: float) -> None:
+        """Learning rates for the fraction of the budget spent so far."""
+        scale = 1.0 - fraction if self.config.lr_schedule == "linear" else 1.0
+        schedule = (
+            (self.actor_opt, self.config.actor_lr),
+            (self.critic_opt, self.config.critic_lr),
+        )
+        for opt, base in schedule:
+            for group in opt.param_groups:
+                group["lr"] = base * scale
+
+    def update(self, rollout: Rollout) -> dict[str, float]:
+        """GAE, then ``update_epochs`` passes of clipped-surrogate minibatch updates."""
+        c = self.config
+        old_values = self.value_norm.denormalize(rollout.value) if c.value_norm else rollout.value
+        advantages, returns = compute_gae(
+            rollout.reward, old_values, rollout.next_value, rollout.done, c.gamma, c.gae_lambda
+        )
+        if c.value_norm:
+            self.value_norm.update(returns)
+            targets = self.value_norm.normalize(returns)
+        else:
+            targets = returns
+        t, b, n = rollout.logp.shape
+        flat = t * b
+        obs = rollout.obs.reshape(flat, n, -1)
+        action = rollout.action.reshape(flat, n, 2)
+        logp_old = rollout.logp.reshape(flat, n)
+        state = rollout.state.reshape(flat, -1)
+        v_old = rollout.value.reshape(flat)
+        adv = advantages.reshape(flat)
+        target = targets.reshape(flat)
+        size = flat // c.num_minibatches
+        stats: dict[str, list[float]] = {k: [] for k in ("pg", "v", "kl", "clip")}
+        for _ in range(c.update_epochs):
+            order = torch.randperm(flat, generator=self.minibatch_rng).to(obs.device)
+            for start in range(0, flat, size):
+                idx = order[start : start + size]
+                self._minibatch(
+                    obs[idx],
+                    action[idx],
+                    logp_old[idx],
+                    adv[idx],
+                    state[idx],
+                    v_old[idx],
+                    target[idx],
+                    stats,
+                )
+        var = returns.var()
+        explained = 1.0 - (returns - old_values).var() / var if var > 0 else torch.tensor(0.0)
+        mean = {k: sum(v) / len(v) for k, v in stats.items()}
+        return {
+            "loss/policy": mean["pg"],
+            "loss/value": mean["v"],
+            "policy/entropy": float(self.actor.entropy().detach()),
+            "policy/approx_kl": mean["kl"],
+            "policy/clip_fraction": mean["clip"],
+            "policy/std": float(self.actor.log_std.detach().exp().mean()),
+            "value/explained_variance": float(explained),
+            "lr/actor": self.actor_opt.param_groups[0]["lr"],
+        }
+
+    def _minibatch(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        logp_old: torch.Tensor,
+        adv: torch.Tensor,
+        state: torch.Tensor,
+        v_old: torch.Tensor,
+        target: torch.Tensor,
+        stats: dict[str, list[float]],
+    ) -> None:
+        c = self.config
+        # policy: clipped surrogate, each agent a sample, advantages shared within an env
+        adv = ((adv - adv.mean()) / (adv.std() + 1e-8)).unsqueeze(-1)  # [M, 1]
+        logp = self.actor.log_prob(self.actor(obs), action)  # [M, N]
+        logratio = logp - logp_old
+        ratio = logratio.exp()
+        pg_loss = -torch.min(ratio * adv, ratio.clamp(1 - c.clip_coef, 1 + c.clip_coef) * adv)
+        actor_loss = pg_loss.mean() - c.ent_coef * self.actor.entropy()
+        # value: PPO2-style clipped loss in normalised units
+        v = self.critic(state)
+        v_clipped = v_old + (v - v_old).clamp(-c.value_clip, c.value_clip)
+        value_loss = 0.5 * torch.max((v - target) ** 2, (v_clipped - target) ** 2).mean()
+        if not (torch.isfinite(actor_loss) and torch.isfinite(value_loss)):
+            raise TrainingError(
+                f"non-finite loss (policy {float(actor_loss)}, value {float(value_loss)}): "
+                "lower actor_lr / critic_lr, or check the rewards for inf/NaN"
+            )
+        for opt, loss, module in (
+            (self.actor_opt, actor_loss, self.actor),
+            (self.critic_opt, value_loss, self.critic),
+        ):
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(module.parameters(), c.max_grad_norm)
+            opt.step()
+        with torch.no_grad():
+            stats["pg"].append(float(pg_loss.mean()))
+            stats["v"].append(float(value_loss))
+            stats["kl"].append(float(((ratio - 1) - logratio).mean()))
+            stats["clip"].append(float(((ratio - 1).abs() > c.clip_coef).float().mean()))
+
+    def state_tree(self) -> dict[str, Any]:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "value_norm": self.value_norm.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "rng": {
+                "action": self.action_rng.get_state(),
+                "minibatch": self.minibatch_rng.get_state(),
+            },
+        }
+
+    def load_tree(self, tree: dict[str, Any]) -> None:
+        dev = torch.device(self.config.device)
+        self.actor.load_state_dict(tree["actor"])
+        self.critic.load_state_dict(tree["critic"])
+        self.value_norm.load_state_dict(tree["value_norm"])
+        self.actor_opt.load_state_dict(tree["actor_opt"])
+        self.critic_opt.load_state_dict(tree["critic_opt"])
+        self.action_rng.set_state(tree["rng"]["action"].to("cpu" if dev.type == "cpu" else dev))
+        self.minibatch_rng.set_state(tree["rng"]["minibatch"])
+
+
+def team_obs(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
+    """h'_i under ``pattern``, reusing the env's observation when the pattern is unchanged."""
+    if torch.equal(pattern, env.state.pattern):
+        return env.obs.team
+    return env.observe_team(pattern)[0]
+
+
+def collect(env: FMAEnv, learner: MAPPO, task: Task, steps: int) -> tuple[Rollout, list]:
+    """Run ``steps`` steps in every env; returns the rollout and the finished episodes' states."""
+    c, finished = learner.config, []
+    records: dict[str, list[torch.Tensor]] = {f.name: [] for f in dataclasses.fields(Rollout)}
+    with torch.no_grad():
+        for _ in range(steps):
+            pattern = task.division(env)
+            obs = team_obs(env, pattern)
+            state = env.obs.state
+            action, logp = learner.actor.sample(obs, learner.action_rng)
+            value = learner.critic(state)
+            result = env.step(action, pattern)
+            next_value = torch.zeros_like(value)
+            if bool(result.done.any()):
+                final = learner.values(result.final_obs.state) * (~result.terminated)
+                next_value = torch.where(result.done, final, next_value)
+                finished.append((result.done, result.final_state))
+            for name, x in (
+                ("obs", obs),
+                ("state", state),
+                ("action", action),
+                ("logp", logp),
+                ("value", value),
+                ("reward", task.reward(result.reward)),
+                ("next_value", next_value),
+                ("done", result.done),
+            ):
+                records[name].append(x)
+        # bootstrap values of the next states inside episodes
+        values = torch.stack(records["value"])
+        after = torch.cat([values[1:], learner.critic(env.obs.state)[None]])
+        after = learner.value_norm.denormalize(after) if c.value_norm else after
+        done = torch.stack(records["done"])
+        next_value = torch.where(done, torch.stack(records["next_value"]), after)
+    rollout = Rollout(
+        **{k: torch.stack(v) for k, v in records.items() if k != "next_value"},
+        next_value=next_value,
+    )
+    return rollout, finished
+
+
+def episode_metrics(finished: list[tuple[torch.Tensor, FMAState]]) -> dict[str, float]:
+    """Means over the episodes that ended in an iteration (empty if none ended)."""
+    if not finished:
+        return {}
+    returns = torch.cat([s.episode_return[d] for d, s in finished])
+    terms = torch.cat([s.episode_terms[d] for d, s in finished])
+    events = torch.cat([s.episode_events[d] for d, s in finished])
+    values = [returns.mean(), *terms.mean(0), *events.mean(0)]
+    return {k: float(v) for k, v in zip(EPISODE_COLUMNS, values, strict=True)}
+
+
+def train(
+    env_config: FMAConfig,
+    config: MAPPOConfig,
+    task: Task,
+    run_dir: str | Path,
+    run_meta: dict[str, Any],
+    resume: bool = False,
+    progress: bool = True,
+    init_actor: dict[str, torch.Tensor] | None = None,
+) -> MAPPO:
+    """Train to ``config.total_env_steps``, checkpointing into ``run_dir``.
+
+    Args:
+        run_meta: JSON-able description of the run (configs, stage); a resumed run must match it.
+        resume: continue from the newest checkpoint in ``run_dir`` (bit-identical on CPU).
+        init_actor: actor weights to start from (fine-tuning); ignored when resuming.
+    """
+    run_dir = Path(run_dir)
+    env = FMAEnv(env_config, num_envs=config.num_envs, device=config.device, seed=config.seed)
+    learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, config)
+    iteration = 0
+    checkpoint = latest_checkpoint(run_dir) if resume else None
+    if resume and checkpoint is None:
+        log.info("no checkpoint in %s: starting from scratch", run_dir)
+    if checkpoint is not None:
+        tree, meta, iteration = load_checkpoint(checkpoint)
+        check_compatible(meta["run"], run_meta, what="run configuration")
+        learner.load_tree(tree["learner"])
+        env.state = FMAState(**{k: v.to(env.device) for k, v in tree["env_state"].items()})
+        env.obs = observe(env.config, env.tables, env.state)
+        env.generator.set_state(tree["env_rng"])
+    elif init_actor is not None:
+        learner.actor.load_state_dict(init_actor)
+    elif (run_dir / "checkpoints").exists() and latest_checkpoint(run_dir) is not None:
+        raise TrainingError(f"{run_dir} already holds a run: pass resume=True or use a new dir")
+    runlog = RunLog(run_dir, EPISODE_COLUMNS + UPDATE_COLUMNS, resume_step=iteration or None)
+    total = config.num_iterations
+    bar = tqdm(total=total, initial=iteration, disable=not progress, desc="MAPPO", unit="it")
+    last_saved = checkpoint
+    try:
+        while iteration < total:
+            learner.set_progress(iteration / total)
+            start = time.perf_counter()
+            rollout, finished = collect(env, learner, task, config.rollout_steps)
+            collected = time.perf_counter()
+            metrics = learner.update(rollout)
+            elapsed = time.perf_counter() - start
+            iteration += 1
+            metrics |= episode_metrics(finished)
+            metrics |= {
+                "time/env_steps_per_s": config.steps_per_iteration / elapsed,
+                "time/rollout_share": (collected - start) / elapsed,
+                "env_steps": iteration * config.steps_per_iteration,
+            }
+            runlog.log(iteration, metrics)
+            bar.update(1)
+            if "episode/R" in metrics:
+                bar.set_postfix(R=f"{metrics['episode/R']:.1f}")
+            if iteration % config.checkpoint_every == 0 or iteration == total:
+                tree = {
+                    "learner": learner.state_tree(),
+                    "env_state": dataclasses.asdict(env.state),
+                    "env_rng": env.generator.get_state(),
+                }
+                meta = {"run": run_meta, "env_steps": iteration * config.steps_per_iteration}
+                last_saved = save_checkpoint(
+                    run_dir,
+                    iteration,
+                    tree,
+                    meta | {"metrics": metrics},
+                    keep=config.keep_checkpoints,
+                )
+    except TrainingError as err:
+        raise TrainingError(f"{err}; last good checkpoint: {last_saved or 'none'}") from err
+    finally:
+        bar.close()
+        runlog.close()
+    (run_dir / "run.json").write_text(json.dumps(run_meta, indent=2))
+    return learner

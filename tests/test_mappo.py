@@ -1,0 +1,202 @@
+"""MAPPO trainer: bootstrapping, first-update ratio, determinism, resume, failure handling."""
+
+import dataclasses
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from iamappo.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from iamappo.division import fixed_rule
+from iamappo.env import FMAConfig, FMAEnv
+from iamappo.env.core import observe
+from iamappo.mappo import MAPPOConfig
+from iamappo.mappo.trainer import MAPPO, Task, TrainingError, collect, train
+from iamappo.runlog import read_csv
+
+ENV = FMAConfig(episode_length=6)
+TINY = MAPPOConfig(
+    num_envs=4,
+    rollout_steps=5,
+    total_env_steps=80,
+    update_epochs=2,
+    num_minibatches=2,
+    hidden_sizes=(16, 16),
+    checkpoint_every=1,
+)
+TASK = Task(division=fixed_rule(8))
+
+
+def meta(config: MAPPOConfig) -> dict:
+    return {"env": ENV.to_dict(), "mappo": config.to_dict()}
+
+
+def run(tmp: Path, config: MAPPOConfig = TINY, **kw) -> MAPPO:
+    return train(ENV, config, TASK, tmp, meta(config), progress=False, **kw)
+
+
+def test_truncation_bootstraps_from_the_final_state_not_the_reset_one() -> None:
+    env = FMAEnv(ENV, num_envs=3, seed=0)
+    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, TINY)
+    rollout, finished = collect(env, learner, TASK, steps=8)  # episodes end after step 6
+    assert rollout.done[:, 0].tolist() == [False] * 5 + [True] + [False] * 2
+    ((_, final),) = finished
+    final_state = observe(ENV, env.tables, final).state
+    with torch.no_grad():
+        want = learner.values(final_state)
+        reset_value = learner.values(rollout.state[6])
+    torch.testing.assert_close(rollout.next_value[5], want)
+    assert not torch.allclose(rollout.next_value[5], reset_value)
+    with torch.no_grad():  # inside an episode: V of the next stored state
+        torch.testing.assert_close(rollout.next_value[2], learner.values(rollout.state[3]))
+
+
+def test_ratio_is_one_on_the_first_minibatch_of_the_first_epoch() -> None:
+    config = dataclasses.replace(TINY, update_epochs=1, num_minibatches=1)
+    env = FMAEnv(ENV, num_envs=4, seed=0)
+    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, config)
+    rollout, _ = collect(env, learner, TASK, steps=5)
+    with torch.no_grad():
+        logp = learner.actor.log_prob(learner.actor(rollout.obs), rollout.action)
+    torch.testing.assert_close(logp, rollout.logp, atol=1e-6, rtol=0)
+    stats = learner.update(rollout)
+    assert stats["policy/approx_kl"] == pytest.approx(0.0, abs=1e-7)
+    assert stats["policy/clip_fraction"] == 0.0
+
+
+def test_two_seeded_runs_are_bit_identical(tmp_path: Path) -> None:
+    a = run(tmp_path / "a")
+    b = run(tmp_path / "b")
+    for key, value in a.actor.state_dict().items():
+        assert torch.equal(value, b.actor.state_dict()[key]), key
+    for key, value in a.critic.state_dict().items():
+        assert torch.equal(value, b.critic.state_dict()[key]), key
+    la, lb = read_csv(tmp_path / "a" / "metrics.csv"), read_csv(tmp_path / "b" / "metrics.csv")
+    assert la["loss/policy"] == lb["loss/policy"] and la["episode/R"] == lb["episode/R"]
+    c = run(tmp_path / "c", dataclasses.replace(TINY, seed=1))
+    assert not torch.equal(a.actor.log_std, c.actor.log_std) or not torch.equal(
+        next(iter(a.critic.parameters())), next(iter(c.critic.parameters()))
+    )
+
+
+def test_checkpoint_round_trip_holds_every_learning_tensor(tmp_path: Path) -> None:
+    learner = run(tmp_path)
+    tree, saved, step = load_checkpoint(latest_checkpoint(tmp_path))
+    assert step == TINY.num_iterations and saved["env_steps"] == 80
+    fresh = MAPPO(ENV.team_obs_dim, ENV.state_dim, TINY)
+    fresh.load_tree(tree["learner"])
+    for name in ("actor", "critic", "value_norm"):
+        want, got = getattr(learner, name).state_dict(), getattr(fresh, name).state_dict()
+        assert all(torch.equal(want[k], got[k]) for k in want), name
+    assert torch.equal(fresh.action_rng.get_state(), learner.action_rng.get_state())
+    state_a = learner.actor_opt.state_dict()["state"]
+    state_b = fresh.actor_opt.state_dict()["state"]
+    assert all(torch.equal(state_a[i]["exp_avg_sq"], state_b[i]["exp_avg_sq"]) for i in state_a)
+
+
+def test_resume_under_another_configuration_is_refused(tmp_path: Path) -> None:
+    run(tmp_path, dataclasses.replace(TINY, total_env_steps=40))
+    # the budget is part of the run's identity (it sets the learning-rate schedule)
+    with pytest.raises(CheckpointError, match="total_env_steps"):
+        run(tmp_path, TINY, resume=True)
+
+
+def test_kill_and_resume_equals_uninterrupted(tmp_path: Path) -> None:
+    script = textwrap.dedent(
+        f"""
+        import sys, torch
+        torch.set_num_threads(1)
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_mappo import ENV, TASK, meta
+        from iamappo.mappo import MAPPOConfig
+        from iamappo.mappo.trainer import train
+        config = MAPPOConfig(num_envs=8, rollout_steps=10, total_env_steps=8 * 10 * 40,
+                             update_epochs=4, num_minibatches=2, hidden_sizes=(32, 32),
+                             checkpoint_every=1)
+        train(ENV, config, TASK, sys.argv[1], meta(config), resume=True, progress=False)
+        """
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-c", script, str(tmp_path / "whole")], check=True, env=env)
+    victim = subprocess.Popen([sys.executable, "-c", script, str(tmp_path / "killed")], env=env)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        ckpt = latest_checkpoint(tmp_path / "killed")
+        if ckpt is not None and load_checkpoint(ckpt)[2] >= 5:
+            break
+        time.sleep(0.05)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    killed_at = load_checkpoint(latest_checkpoint(tmp_path / "killed"))[2]
+    assert 5 <= killed_at < 40, "the run was not interrupted mid-way"
+    subprocess.run([sys.executable, "-c", script, str(tmp_path / "killed")], check=True, env=env)
+    a, _, step_a = load_checkpoint(latest_checkpoint(tmp_path / "whole"))
+    b, _, step_b = load_checkpoint(latest_checkpoint(tmp_path / "killed"))
+    assert step_a == step_b == 40
+    for part in ("actor", "critic", "actor_opt", "value_norm"):
+        flat_a, flat_b = _tensors(a["learner"][part]), _tensors(b["learner"][part])
+        assert flat_a.keys() == flat_b.keys()
+        assert all(torch.equal(flat_a[k], flat_b[k]) for k in flat_a), part
+    rows_a = read_csv(tmp_path / "whole" / "metrics.csv")
+    rows_b = read_csv(tmp_path / "killed" / "metrics.csv")
+    assert rows_a["step"] == rows_b["step"] == [float(i) for i in range(1, 41)]
+    assert rows_a["loss/value"] == rows_b["loss/value"]
+
+
+def _tensors(tree, prefix: str = "") -> dict[str, torch.Tensor]:
+    if isinstance(tree, torch.Tensor):
+        return {prefix: tree}
+    if isinstance(tree, dict):
+        out = {}
+        for k, v in tree.items():
+            out |= _tensors(v, f"{prefix}/{k}")
+        return out
+    return {}
+
+
+def test_non_finite_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(
+    tmp_path: Path,
+) -> None:
+    calls = {"n": 0}
+
+    def poisoned(terms):
+        calls["n"] += 1
+        return terms.total * (math.nan if calls["n"] > 2 * TINY.rollout_steps else 1.0)
+
+    with pytest.raises(TrainingError, match=r"non-finite loss.*last good checkpoint"):
+        train(ENV, TINY, Task(fixed_rule(8), poisoned), tmp_path, meta(TINY), progress=False)
+    tree, _, step = load_checkpoint(latest_checkpoint(tmp_path))
+    assert step == 2
+    assert all(torch.isfinite(v).all() for v in tree["learner"]["actor"].values())
+
+
+def test_a_run_directory_is_not_overwritten_without_resume(tmp_path: Path) -> None:
+    run(tmp_path)
+    with pytest.raises(TrainingError, match="already holds a run"):
+        run(tmp_path)
+
+
+def test_a_tiny_run_on_an_easy_task_improves_the_return(tmp_path: Path) -> None:
+    # a pursuer that stands still in the middle of the F8: the swarm must learn to move off it
+    easy = FMAConfig(
+        episode_length=50, adversary_policy="stationary", adversary_init_distance=(0.0, 0.3)
+    )
+    config = MAPPOConfig(
+        num_envs=16,
+        rollout_steps=50,
+        total_env_steps=16 * 50 * 12,
+        hidden_sizes=(32, 32),
+        checkpoint_every=100,
+    )
+    train(easy, config, TASK, tmp_path, {"easy": True}, progress=False)
+    log = read_csv(tmp_path / "metrics.csv")
+    first, last = sum(log["episode/R"][:3]) / 3, sum(log["episode/R"][-3:]) / 3
+    assert first < -3000  # the untrained swarm sits on the pursuer
+    assert last > 0.6 * first  # the penalty fell by at least 40 % in 12 updates
