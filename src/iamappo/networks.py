@@ -8,19 +8,48 @@ import torch
 from torch import nn
 
 
-class MLP(nn.Module):
-    """LayerNorm on the raw input, then ``Linear -> LayerNorm -> Tanh`` per hidden layer.
+class RunningMeanStd(nn.Module):
+    """Running mean and variance (float64 buffers) of a stream of ``[..., *shape]`` batches.
 
-    The input LayerNorm is the whole of our observation normalisation: positions stay raw (metres)
-    in the environment, as in the paper (MAPPO's ``use_feature_normalization`` habit).
+    Used per feature for observations and states (positions stay raw metres in the environment,
+    as in the paper; this is the networks' normalisation) and as a scalar for value targets.
     """
+
+    def __init__(self, shape: tuple[int, ...] = (), clip: float = 10.0) -> None:
+        super().__init__()
+        self.clip = clip
+        self.register_buffer("mean", torch.zeros(shape, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(shape, dtype=torch.float64))
+        self.register_buffer("count", torch.full((), 1e-4, dtype=torch.float64))
+
+    def update(self, x: torch.Tensor) -> None:
+        """Fold in a batch whose trailing dims are ``shape`` (Chan et al.'s parallel update)."""
+        x = x.detach().to(torch.float64).reshape(-1, *self.mean.shape)
+        batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + n
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.mean += delta * n / total
+        self.var = m2 / total
+        self.count = total
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        z = (x - self.mean) / self.var.sqrt().clamp_min(1e-6)
+        return z.clamp(-self.clip, self.clip).to(x.dtype)
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x * self.var.sqrt().clamp_min(1e-6) + self.mean).to(x.dtype)
+
+
+class MLP(nn.Module):
+    """``Linear -> Tanh`` per hidden layer, then a linear head (orthogonal init)."""
 
     def __init__(self, in_dim: int, hidden: Sequence[int], out_dim: int, out_gain: float) -> None:
         super().__init__()
-        layers: list[nn.Module] = [nn.LayerNorm(in_dim)]
+        layers: list[nn.Module] = []
         width = in_dim
         for h in hidden:
-            layers += [nn.Linear(width, h), nn.LayerNorm(h), nn.Tanh()]
+            layers += [nn.Linear(width, h), nn.Tanh()]
             width = h
         head = nn.Linear(width, out_dim)
         layers.append(head)
@@ -37,19 +66,22 @@ class MLP(nn.Module):
 class GaussianActor(nn.Module):
     """pi(a | o): a diagonal Gaussian over the 2-D acceleration with a learned, state-free std.
 
-    ``forward(obs [..., obs_dim]) -> mean [..., act_dim]``; actions are sampled unclipped (the env
-    clips them), and log-probabilities are of the unclipped sample.
+    ``forward(obs [..., obs_dim]) -> mean [..., act_dim]`` on raw observations, normalised by the
+    running statistics ``obs_norm`` (updated by the trainer between iterations, frozen within
+    one). Actions are sampled unclipped (the env clips them); log-probabilities are of the
+    unclipped sample.
     """
 
     def __init__(
         self, obs_dim: int, act_dim: int, hidden: Sequence[int], init_log_std: float
     ) -> None:
         super().__init__()
+        self.obs_norm = RunningMeanStd((obs_dim,))
         self.mean = MLP(obs_dim, hidden, act_dim, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.mean(obs)
+        return self.mean(self.obs_norm.normalize(obs))
 
     def sample(
         self, obs: torch.Tensor, generator: torch.Generator
@@ -70,11 +102,13 @@ class GaussianActor(nn.Module):
 
 
 class Critic(nn.Module):
-    """V(s): ``forward(state [..., state_dim]) -> value [...]`` (in normalised units)."""
+    """V(s): ``forward(state [..., state_dim]) -> value [...]`` in normalised value units, on raw
+    states normalised by the running statistics ``state_norm``."""
 
     def __init__(self, state_dim: int, hidden: Sequence[int]) -> None:
         super().__init__()
+        self.state_norm = RunningMeanStd((state_dim,))
         self.value = MLP(state_dim, hidden, 1, out_gain=1.0)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return self.value(state).squeeze(-1)
+        return self.value(self.state_norm.normalize(state)).squeeze(-1)

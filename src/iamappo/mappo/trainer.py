@@ -31,7 +31,7 @@ from iamappo.env.core import FMAState, RewardTerms, observe
 from iamappo.env.fma import FMAEnv
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.gae import compute_gae
-from iamappo.networks import Critic, GaussianActor
+from iamappo.networks import Critic, GaussianActor, RunningMeanStd
 from iamappo.runlog import RunLog
 
 log = logging.getLogger(__name__)
@@ -81,32 +81,6 @@ class Task:
     reward: RewardFn = total_reward
 
 
-class RunningMeanStd(nn.Module):
-    """Running mean and variance of value targets (float64), for value normalisation."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.register_buffer("mean", torch.zeros((), dtype=torch.float64))
-        self.register_buffer("var", torch.ones((), dtype=torch.float64))
-        self.register_buffer("count", torch.full((), 1e-4, dtype=torch.float64))
-
-    def update(self, x: torch.Tensor) -> None:
-        x = x.detach().to(torch.float64).flatten()
-        batch_mean, batch_var, n = x.mean(), x.var(unbiased=False), x.numel()
-        delta = batch_mean - self.mean
-        total = self.count + n
-        self.mean += delta * n / total
-        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
-        self.var = m2 / total
-        self.count = total
-
-    def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        return ((x - self.mean) / self.var.sqrt().clamp_min(1e-6)).to(x.dtype)
-
-    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
-        return (x * self.var.sqrt().clamp_min(1e-6) + self.mean).to(x.dtype)
-
-
 @dataclasses.dataclass
 class Rollout:
     """One iteration's experience; leading axes ``[T, B]``."""
@@ -131,8 +105,12 @@ class MAPPO:
         self.actor = GaussianActor(obs_dim, 2, config.hidden_sizes, config.init_log_std).to(dev)
         self.critic = Critic(state_dim, config.hidden_sizes).to(dev)
         self.value_norm = RunningMeanStd().to(dev)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, eps=1e-5)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5)
+        self.actor_opt = torch.optim.Adam(
+            self.actor.parameters(), lr=config.actor_lr, eps=1e-5, fused=True
+        )
+        self.critic_opt = torch.optim.Adam(
+            self.critic.parameters(), lr=config.critic_lr, eps=1e-5, fused=True
+        )
         self.action_rng = torch.Generator(dev).manual_seed(config.seed + 1)
         self.minibatch_rng = torch.Generator("cpu").manual_seed(config.seed + 2)
 
@@ -189,6 +167,9 @@ class MAPPO:
                     target[idx],
                     stats,
                 )
+        # input statistics move between iterations only, so the ratio of the first minibatch is 1
+        self.actor.obs_norm.update(rollout.obs)
+        self.critic.state_norm.update(rollout.state)
         var = returns.var()
         explained = 1.0 - (returns - old_values).var() / var if var > 0 else torch.tensor(0.0)
         mean = {k: sum(v) / len(v) for k, v in stats.items()}
@@ -228,7 +209,7 @@ class MAPPO:
         value_loss = 0.5 * torch.max((v - target) ** 2, (v_clipped - target) ** 2).mean()
         if not (torch.isfinite(actor_loss) and torch.isfinite(value_loss)):
             raise TrainingError(
-                f"non-finite loss (policy {float(actor_loss)}, value {float(value_loss)}): "
+                f"non-finite loss (policy {actor_loss.item()}, value {value_loss.item()}): "
                 "lower actor_lr / critic_lr, or check the rewards for inf/NaN"
             )
         for opt, loss, module in (

@@ -1,0 +1,164 @@
+"""Stage 1: one MAPPO teacher per formation, trained with every agent pinned to it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from iamappo.checkpoint import CheckpointError
+from iamappo.division import DivisionRule, fixed_rule
+from iamappo.env.config import ConfigError, FMAConfig
+from iamappo.env.fma import FMAEnv
+from iamappo.mappo.config import MAPPOConfig
+from iamappo.mappo.trainer import Task, train
+from iamappo.networks import GaussianActor
+from iamappo.rollout import Episode, Policy, heuristic_policy, random_policy, rollout
+
+POLICY_FILE = "policy.safetensors"
+POLICY_META = "policy.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class TeacherConfig:
+    """A teacher run: its formation, the task and the trainer's hyperparameters."""
+
+    formation: int = 8
+    """Formation size c every agent holds (a size in ``env.formations``)."""
+    env: FMAConfig = dataclasses.field(default_factory=FMAConfig)
+    mappo: MAPPOConfig = dataclasses.field(default_factory=MAPPOConfig)
+
+    def __post_init__(self) -> None:
+        if self.formation not in self.env.formations:
+            raise ConfigError(
+                f"TeacherConfig.formation={self.formation}: must be one of "
+                f"env.formations={self.env.formations}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "formation": self.formation,
+            "env": self.env.to_dict(),
+            "mappo": self.mappo.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TeacherConfig:
+        unknown = sorted(set(data) - {"formation", "env", "mappo"})
+        if unknown:
+            raise ConfigError(
+                f"unknown TeacherConfig field(s) {unknown}; valid: formation, env, mappo"
+            )
+        return cls(
+            formation=int(data.get("formation", 8)),
+            env=FMAConfig.from_dict(data.get("env", {})),
+            mappo=MAPPOConfig.from_dict(data.get("mappo", {})),
+        )
+
+
+def train_teacher(
+    config: TeacherConfig, out_dir: str | Path, resume: bool = False, progress: bool = True
+) -> Path:
+    """Train teacher pi^c and write ``out_dir/policy.safetensors`` + ``policy.json``.
+
+    ``out_dir`` also holds ``checkpoints/``, ``metrics.csv`` and ``tensorboard/``.
+    """
+    out = Path(out_dir)
+    meta = {"stage": "teacher", **config.to_dict()}
+    learner = train(
+        config.env,
+        config.mappo,
+        Task(division=fixed_rule(config.formation)),
+        out,
+        run_meta=meta,
+        resume=resume,
+        progress=progress,
+    )
+    save_policy(out, learner.actor, meta)
+    return out
+
+
+def save_policy(out_dir: Path, actor: GaussianActor, meta: dict[str, Any]) -> None:
+    """Actor weights (safetensors) and their description (JSON), each written atomically."""
+    weights = {k: v.detach().cpu().contiguous() for k, v in actor.state_dict().items()}
+    tmp = out_dir / f".{POLICY_FILE}.tmp"
+    save_file(weights, str(tmp))
+    os.replace(tmp, out_dir / POLICY_FILE)
+    tmp = out_dir / f".{POLICY_META}.tmp"
+    tmp.write_text(json.dumps(meta, indent=2))
+    os.replace(tmp, out_dir / POLICY_META)
+
+
+def load_policy(run_dir: str | Path, device: str = "cpu") -> tuple[GaussianActor, dict[str, Any]]:
+    """(actor, its JSON description) from a stage directory; never executes code."""
+    run = Path(run_dir)
+    try:
+        meta = json.loads((run / POLICY_META).read_text())
+        weights = load_file(str(run / POLICY_FILE), device=device)
+    except Exception as err:  # missing files, bad JSON, or a file safetensors refuses
+        raise CheckpointError(
+            f"{run}: no readable {POLICY_FILE} + {POLICY_META} ({err}); train the stage first"
+        ) from err
+    config = TeacherConfig.from_dict({k: v for k, v in meta.items() if k != "stage"})
+    actor = GaussianActor(
+        config.env.team_obs_dim, 2, config.mappo.hidden_sizes, config.mappo.init_log_std
+    ).to(device)
+    try:
+        actor.load_state_dict(weights)
+    except RuntimeError as err:
+        raise CheckpointError(f"{run}: weights do not match {POLICY_META}: {err}") from err
+    return actor, meta
+
+
+def actor_policy(actor: GaussianActor) -> Policy:
+    """The deterministic (mean) action of ``actor`` on h'_i under the chosen pattern."""
+
+    def policy(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return actor(env.observe_team(pattern)[0])
+
+    return policy
+
+
+def summarise(episode: Episode) -> dict[str, float]:
+    """Per-episode means with 95 % CI half-widths of R, plus the teacher's bars.
+
+    ``formation_ok`` is the fraction of steps with R_f = 0, i.e. every group's Hausdorff error
+    within phi_f.
+    """
+    returns = episode.returns
+    e = returns.shape[0]
+    out = {name: float(returns[:, k].mean()) for k, name in enumerate(Episode.REWARD_NAMES)}
+    out["R_ci95"] = float(1.96 * returns[:, 0].std() / math.sqrt(e)) if e > 1 else math.nan
+    events = episode.event_totals.float()
+    out |= {name: float(events[:, k].mean()) for k, name in enumerate(Episode.EVENT_NAMES)}
+    out["formation_ok"] = float((episode.reward[..., 1] == 0).float().mean())
+    out["episodes"] = e
+    return out
+
+
+def evaluate(
+    env_config: FMAConfig, policy: Policy, division: DivisionRule, episodes: int, seed: int
+) -> dict[str, float]:
+    """Run ``episodes`` seeded episodes in one batch and summarise them."""
+    env = FMAEnv(env_config, num_envs=episodes, seed=seed)
+    return summarise(rollout(env, policy, division, seed=seed))
+
+
+def evaluate_teacher(run_dir: str | Path, episodes: int = 600, seed: int = 12345) -> dict:
+    """The teacher, the scripted controller and random actions on the same seeded episodes."""
+    actor, meta = load_policy(run_dir)
+    config = TeacherConfig.from_dict({k: v for k, v in meta.items() if k != "stage"})
+    rule = fixed_rule(config.formation)
+    return {
+        "teacher": evaluate(config.env, actor_policy(actor), rule, episodes, seed),
+        "scripted": evaluate(config.env, heuristic_policy, rule, episodes, seed),
+        "random": evaluate(config.env, random_policy, rule, episodes, seed),
+    }
