@@ -196,7 +196,7 @@ def test_a_tiny_run_on_an_easy_task_improves_the_return(tmp_path: Path) -> None:
         checkpoint_every=100,
     )
     train(easy, config, TASK, tmp_path, {"easy": True}, progress=False)
-    log = read_csv(tmp_path / "metrics.csv")
-    first, last = sum(log["episode/R"][:3]) / 3, sum(log["episode/R"][-3:]) / 3
+    returns = [r for r in read_csv(tmp_path / "metrics.csv")["episode/R"] if not math.isnan(r)]
+    first, last = sum(returns[:3]) / 3, sum(returns[-3:]) / 3
     assert first < -3000  # the untrained swarm sits on the pursuer
     assert last > 0.6 * first  # the penalty fell by at least 40 % in 12 updates

@@ -257,8 +257,18 @@ def team_obs(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
     return env.observe_team(pattern)[0]
 
 
-def collect(env: FMAEnv, learner: MAPPO, task: Task, steps: int) -> tuple[Rollout, list]:
-    """Run ``steps`` steps in every env; returns the rollout and the finished episodes' states."""
+def collect(
+    env: FMAEnv,
+    learner: MAPPO,
+    task: Task,
+    steps: int,
+    partial: torch.Tensor | None = None,
+) -> tuple[Rollout, list]:
+    """Run ``steps`` steps in every env; returns the rollout and the finished episodes' states.
+
+    ``partial [B]`` marks envs whose current episode did not start at t = 0 (staggered starts);
+    their episode is left out of the finished list, and the mark is cleared when it ends.
+    """
     c, finished = learner.config, []
     records: dict[str, list[torch.Tensor]] = {f.name: [] for f in dataclasses.fields(Rollout)}
     with torch.no_grad():
@@ -273,7 +283,10 @@ def collect(env: FMAEnv, learner: MAPPO, task: Task, steps: int) -> tuple[Rollou
             if bool(result.done.any()):
                 final = learner.values(result.final_obs.state) * (~result.terminated)
                 next_value = torch.where(result.done, final, next_value)
-                finished.append((result.done, result.final_state))
+                whole = result.done if partial is None else result.done & ~partial
+                finished.append((whole, result.final_state))
+                if partial is not None:
+                    partial &= ~result.done
             for name, x in (
                 ("obs", obs),
                 ("state", state),
@@ -300,6 +313,7 @@ def collect(env: FMAEnv, learner: MAPPO, task: Task, steps: int) -> tuple[Rollou
 
 def episode_metrics(finished: list[tuple[torch.Tensor, FMAState]]) -> dict[str, float]:
     """Means over the episodes that ended in an iteration (empty if none ended)."""
+    finished = [(d, s) for d, s in finished if bool(d.any())]
     if not finished:
         return {}
     returns = torch.cat([s.episode_return[d] for d, s in finished])
@@ -328,6 +342,12 @@ def train(
     """
     run_dir = Path(run_dir)
     env = FMAEnv(env_config, num_envs=config.num_envs, device=config.device, seed=config.seed)
+    # stagger the episodes: with all envs in one phase, each iteration sees one slice of the
+    # episode and the value targets swing from iteration to iteration
+    env.state.t = torch.randint(
+        env_config.episode_length, (config.num_envs,), generator=env.generator, device=env.device
+    )
+    partial = env.state.t > 0
     learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, config)
     iteration = 0
     checkpoint = latest_checkpoint(run_dir) if resume else None
@@ -340,6 +360,7 @@ def train(
         env.state = FMAState(**{k: v.to(env.device) for k, v in tree["env_state"].items()})
         env.obs = observe(env.config, env.tables, env.state)
         env.generator.set_state(tree["env_rng"])
+        partial = tree["partial"].to(env.device)
     elif init_actor is not None:
         learner.actor.load_state_dict(init_actor)
     elif (run_dir / "checkpoints").exists() and latest_checkpoint(run_dir) is not None:
@@ -352,7 +373,7 @@ def train(
         while iteration < total:
             learner.set_progress(iteration / total)
             start = time.perf_counter()
-            rollout, finished = collect(env, learner, task, config.rollout_steps)
+            rollout, finished = collect(env, learner, task, config.rollout_steps, partial)
             collected = time.perf_counter()
             metrics = learner.update(rollout)
             elapsed = time.perf_counter() - start
@@ -372,6 +393,7 @@ def train(
                     "learner": learner.state_tree(),
                     "env_state": dataclasses.asdict(env.state),
                     "env_rng": env.generator.get_state(),
+                    "partial": partial.clone(),
                 }
                 meta = {"run": run_meta, "env_steps": iteration * config.steps_per_iteration}
                 last_saved = save_checkpoint(
