@@ -7,15 +7,12 @@ import itertools
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import yaml
 
+from iamappo.configbase import ConfigBase, ConfigError
+
 Team = tuple[int, ...]
-
-
-class ConfigError(ValueError):
-    """A configuration value is impossible; the message names the field and what is allowed."""
 
 
 def _default_teams() -> tuple[tuple[Team, ...], ...]:
@@ -23,7 +20,7 @@ def _default_teams() -> tuple[tuple[Team, ...], ...]:
 
 
 @dataclasses.dataclass(frozen=True)
-class FMAConfig:
+class FMAConfig(ConfigBase):
     """Every parameter of the FMA task. Defaults: the paper's Table II, else docs/assumptions.md.
 
     Per-formation fields (``max_speeds``, ``division_intervals``, ``template_radii``, ``teams``)
@@ -133,25 +130,6 @@ class FMAConfig:
         return 4 * self.num_agents + 4
 
     # ---- I/O ----
-    def to_dict(self) -> dict[str, Any]:
-        """Plain nested lists/floats, suitable for YAML and JSON."""
-
-        def plain(x: Any) -> Any:
-            return [plain(e) for e in x] if isinstance(x, tuple) else x
-
-        return {f.name: plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> FMAConfig:
-        """Build from a mapping; unknown keys are an error."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(
-                f"unknown FMAConfig field(s) {unknown}; valid fields are: {sorted(known)}"
-            )
-        return cls(**data)
-
     def to_yaml(self, path: str | Path) -> None:
         Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
 
@@ -161,10 +139,6 @@ class FMAConfig:
         if not isinstance(data, Mapping):
             raise ConfigError(f"{path}: expected a mapping of FMAConfig fields, got {type(data)}")
         return cls.from_dict(data)
-
-    def replace(self, **changes: Any) -> FMAConfig:
-        """A copy with some fields changed (validated again)."""
-        return self.from_dict({**self.to_dict(), **changes})
 
     def formation_index(self, size: int) -> int:
         """Index k of formation size ``size`` in ``formations``."""
@@ -176,10 +150,7 @@ class FMAConfig:
     def _validate(self) -> None:
         from iamappo.env.adversary import ADVERSARY_POLICIES
 
-        def need(ok: bool, field: str, allowed: str) -> None:
-            if not ok:
-                raise ConfigError(f"FMAConfig.{field}={getattr(self, field)!r}: {allowed}")
-
+        need = self.need
         need(self.num_agents >= 1, "num_agents", "must be >= 1")
         need(len(self.formations) >= 1, "formations", "must list at least one formation size")
         need(

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
-from typing import Any
 
-from iamappo.env.config import ConfigError
+from iamappo.configbase import ConfigBase
 
 
 @dataclasses.dataclass(frozen=True)
-class MAPPOConfig:
+class MAPPOConfig(ConfigBase):
     """MAPPO with CTDE (paper eq. (MAPPO update)); defaults are those we ship for the teachers."""
 
     num_envs: int = 128
@@ -59,10 +57,7 @@ class MAPPOConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
 
-        def need(ok: bool, field: str, allowed: str) -> None:
-            if not ok:
-                raise ConfigError(f"MAPPOConfig.{field}={getattr(self, field)!r}: {allowed}")
-
+        need = self.need
         for name in ("num_envs", "rollout_steps", "update_epochs", "num_minibatches"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
         for name in ("checkpoint_every", "keep_checkpoints", "total_env_steps"):
@@ -92,22 +87,3 @@ class MAPPOConfig:
     def num_iterations(self) -> int:
         """Iterations needed to spend ``total_env_steps`` (rounded up)."""
         return -(-self.total_env_steps // self.steps_per_iteration)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
-            for f in dataclasses.fields(self)
-        }
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> MAPPOConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(
-                f"unknown MAPPOConfig field(s) {unknown}; valid fields are: {sorted(known)}"
-            )
-        return cls(**data)
-
-    def replace(self, **changes: Any) -> MAPPOConfig:
-        return self.from_dict({**self.to_dict(), **changes})
