@@ -350,7 +350,9 @@ def train(
     partial = env.state.t > 0
     learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, config)
     iteration = 0
-    checkpoint = latest_checkpoint(run_dir) if resume else None
+    checkpoint = latest_checkpoint(run_dir)
+    if checkpoint is not None and not resume:
+        raise TrainingError(f"{run_dir} already holds a run: pass resume=True or use a new dir")
     if resume and checkpoint is None:
         log.info("no checkpoint in %s: starting from scratch", run_dir)
     if checkpoint is not None:
@@ -363,8 +365,6 @@ def train(
         partial = tree["partial"].to(env.device)
     elif init_actor is not None:
         learner.actor.load_state_dict(init_actor)
-    elif (run_dir / "checkpoints").exists() and latest_checkpoint(run_dir) is not None:
-        raise TrainingError(f"{run_dir} already holds a run: pass resume=True or use a new dir")
     runlog = RunLog(run_dir, EPISODE_COLUMNS + UPDATE_COLUMNS, resume_step=iteration or None)
     total = config.num_iterations
     bar = tqdm(total=total, initial=iteration, disable=not progress, desc="MAPPO", unit="it")
