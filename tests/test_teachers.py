@@ -95,3 +95,12 @@ def test_cli_trains_resumes_and_evaluates(tmp_path: Path, capsys) -> None:
     table = capsys.readouterr().out
     assert "| teacher |" in table and "| scripted |" in table and "| random |" in table
     assert main(["evaluate-teacher", str(tmp_path / "missing")]) == 2
+
+
+def test_a_teacher_can_optimise_one_reward_term_alone(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"TeacherConfig\.reward='R_x'"):
+        TeacherConfig(reward="R_x")
+    config = TeacherConfig.from_dict({**TINY.to_dict(), "reward": "R_e"})
+    out = train_teacher(config, tmp_path / "r_e", progress=False)
+    _, meta = load_policy(out)
+    assert meta["reward"] == "R_e"

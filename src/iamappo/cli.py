@@ -34,13 +34,13 @@ def load_config(path: str | None, overrides: Sequence[str]) -> FMAConfig:
 
 
 def load_teacher_config(
-    path: str | None, formation: int, overrides: Sequence[str]
+    path: str | None, formation: int, overrides: Sequence[str], reward: str = "R"
 ) -> TeacherConfig:
     """TeacherConfig from an optional YAML file, ``--formation``, then ``env.k=v``/``mappo.k=v``."""
     data = yaml.safe_load(Path(path).read_text()) if path else {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping with optional keys env, mappo")
-    data = {**data, "formation": formation}
+    data = {**data, "formation": formation, "reward": reward}
     for key, value in parse_overrides(overrides).items():
         section, _, field = key.partition(".")
         if section not in ("env", "mappo") or not field:
@@ -55,7 +55,7 @@ def load_teacher_config(
 def _train_teacher(args: argparse.Namespace) -> None:
     from iamappo.teachers import train_teacher
 
-    config = load_teacher_config(args.config, args.formation, args.overrides)
+    config = load_teacher_config(args.config, args.formation, args.overrides, args.reward)
     out = train_teacher(config, args.out, resume=args.resume)
     print(f"teacher F{config.formation} written to {out}")
 
@@ -123,6 +123,12 @@ def build_parser() -> argparse.ArgumentParser:
     teacher.add_argument("--out", required=True, help="run directory")
     teacher.add_argument("--config", help="YAML with optional sections env: and mappo:")
     teacher.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    teacher.add_argument(
+        "--reward",
+        default="R",
+        choices=["R", "R_f", "R_a", "R_e"],
+        help="the paper's R (default), or one term alone to check it is learnable by itself",
+    )
     teacher.add_argument(
         "overrides", nargs="*", metavar="section.key=value", help="env.* or mappo.* overrides"
     )

@@ -18,7 +18,7 @@ from iamappo.division import DivisionRule, fixed_rule
 from iamappo.env.config import ConfigError, FMAConfig
 from iamappo.env.fma import FMAEnv
 from iamappo.mappo.config import MAPPOConfig
-from iamappo.mappo.trainer import Task, train
+from iamappo.mappo.trainer import REWARDS, Task, train
 from iamappo.networks import GaussianActor
 from iamappo.rollout import Episode, Policy, heuristic_policy, random_policy, rollout
 
@@ -32,10 +32,17 @@ class TeacherConfig:
 
     formation: int = 8
     """Formation size c every agent holds (a size in ``env.formations``)."""
+    reward: str = "R"
+    """What the teacher maximises: the paper's ``R``, or one term alone (``R_f``, ``R_a``,
+    ``R_e``) to check that each part of the task is learnable by itself."""
     env: FMAConfig = dataclasses.field(default_factory=FMAConfig)
     mappo: MAPPOConfig = dataclasses.field(default_factory=MAPPOConfig)
 
     def __post_init__(self) -> None:
+        if self.reward not in REWARDS:
+            raise ConfigError(
+                f"TeacherConfig.reward={self.reward!r}: must be one of {sorted(REWARDS)}"
+            )
         if self.formation not in self.env.formations:
             raise ConfigError(
                 f"TeacherConfig.formation={self.formation}: must be one of "
@@ -45,19 +52,21 @@ class TeacherConfig:
     def to_dict(self) -> dict[str, Any]:
         return {
             "formation": self.formation,
+            "reward": self.reward,
             "env": self.env.to_dict(),
             "mappo": self.mappo.to_dict(),
         }
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TeacherConfig:
-        unknown = sorted(set(data) - {"formation", "env", "mappo"})
+        unknown = sorted(set(data) - {"formation", "reward", "env", "mappo"})
         if unknown:
             raise ConfigError(
-                f"unknown TeacherConfig field(s) {unknown}; valid: formation, env, mappo"
+                f"unknown TeacherConfig field(s) {unknown}; valid: formation, reward, env, mappo"
             )
         return cls(
             formation=int(data.get("formation", 8)),
+            reward=str(data.get("reward", "R")),
             env=FMAConfig.from_dict(data.get("env", {})),
             mappo=MAPPOConfig.from_dict(data.get("mappo", {})),
         )
@@ -75,7 +84,7 @@ def train_teacher(
     learner = train(
         config.env,
         config.mappo,
-        Task(division=fixed_rule(config.formation)),
+        Task(division=fixed_rule(config.formation), reward=REWARDS[config.reward]),
         out,
         run_meta=meta,
         resume=resume,

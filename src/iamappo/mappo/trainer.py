@@ -73,6 +73,15 @@ def total_reward(terms: RewardTerms) -> torch.Tensor:
     return terms.total
 
 
+REWARDS: dict[str, RewardFn] = {
+    "R": total_reward,
+    "R_f": lambda terms: terms.formation,
+    "R_a": lambda terms: terms.area,
+    "R_e": lambda terms: terms.evasion,
+}
+"""Rewards a run can optimise by name: the paper's R, or one of its terms alone (ablations)."""
+
+
 @dataclasses.dataclass
 class Task:
     """What a MAPPO run optimises: who picks the pattern each step, and which reward."""
