@@ -104,3 +104,14 @@ def test_a_teacher_can_optimise_one_reward_term_alone(tmp_path: Path) -> None:
     out = train_teacher(config, tmp_path / "r_e", progress=False)
     _, meta = load_policy(out)
     assert meta["reward"] == "R_e"
+
+
+@pytest.mark.slow
+def test_an_f4_teacher_beats_random_actions(tmp_path: Path) -> None:
+    # ~2.5 min on 2 cores; shorter runs pass through a phase where the swarm flees out of the area
+    config = TeacherConfig(formation=4, mappo=MAPPOConfig(total_env_steps=1_000_000))
+    out = train_teacher(config, tmp_path / "f4", progress=False)
+    results = evaluate_teacher(out, episodes=100, seed=7)
+    teacher, rand = results["teacher"], results["random"]
+    assert teacher["R"] > 0.7 * rand["R"]  # at least 30 % less penalty
+    assert teacher["collisions"] < 0.5 * rand["collisions"]
