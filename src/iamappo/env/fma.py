@@ -112,6 +112,8 @@ class FMAEnv:
         """
         if self.check_inputs:
             self._check_pattern(pattern)
+        if torch.equal(pattern, self.state.pattern):  # already in the current observation
+            return self.obs.team, self.obs.team_mask
         pv = torch.cat([self.state.p, self.state.v], dim=-1)
         kidx = self.tables.pattern_index(pattern.long())
         slots, mask, _ = core.team_slots(self.tables, kidx, pv, self.obs.neighbours)

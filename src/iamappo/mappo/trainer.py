@@ -125,8 +125,11 @@ class MAPPO:
 
     def values(self, state: torch.Tensor) -> torch.Tensor:
         """Denormalised V(s) ``[...]``."""
-        v = self.critic(state)
-        return self.value_norm.denormalize(v) if self.config.value_norm else v
+        return self.denormalize(self.critic(state))
+
+    def denormalize(self, value: torch.Tensor) -> torch.Tensor:
+        """Critic outputs in return units (identity without value normalisation)."""
+        return self.value_norm.denormalize(value) if self.config.value_norm else value
 
     def set_progress(self, fraction: float) -> None:
         """Learning rates for the fraction of the budget spent so far."""
@@ -142,7 +145,7 @@ class MAPPO:
     def update(self, rollout: Rollout) -> dict[str, float]:
         """GAE, then ``update_epochs`` passes of clipped-surrogate minibatch updates."""
         c = self.config
-        old_values = self.value_norm.denormalize(rollout.value) if c.value_norm else rollout.value
+        old_values = self.denormalize(rollout.value)
         advantages, returns = compute_gae(
             rollout.reward, old_values, rollout.next_value, rollout.done, c.gamma, c.gae_lambda
         )
@@ -259,13 +262,6 @@ class MAPPO:
         self.minibatch_rng.set_state(tree["rng"]["minibatch"])
 
 
-def team_obs(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
-    """h'_i under ``pattern``, reusing the env's observation when the pattern is unchanged."""
-    if torch.equal(pattern, env.state.pattern):
-        return env.obs.team
-    return env.observe_team(pattern)[0]
-
-
 def collect(
     env: FMAEnv,
     learner: MAPPO,
@@ -278,12 +274,12 @@ def collect(
     ``partial [B]`` marks envs whose current episode did not start at t = 0 (staggered starts);
     their episode is left out of the finished list, and the mark is cleared when it ends.
     """
-    c, finished = learner.config, []
+    finished: list[tuple[torch.Tensor, FMAState]] = []
     records: dict[str, list[torch.Tensor]] = {f.name: [] for f in dataclasses.fields(Rollout)}
     with torch.no_grad():
         for _ in range(steps):
             pattern = task.division(env)
-            obs = team_obs(env, pattern)
+            obs = env.observe_team(pattern)[0]
             state = env.obs.state
             action, logp = learner.actor.sample(obs, learner.action_rng)
             value = learner.critic(state)
@@ -310,7 +306,7 @@ def collect(
         # bootstrap values of the next states inside episodes
         values = torch.stack(records["value"])
         after = torch.cat([values[1:], learner.critic(env.obs.state)[None]])
-        after = learner.value_norm.denormalize(after) if c.value_norm else after
+        after = learner.denormalize(after)
         done = torch.stack(records["done"])
         next_value = torch.where(done, torch.stack(records["next_value"]), after)
     rollout = Rollout(
