@@ -33,7 +33,7 @@ def main() -> None:
     config = MAPPOConfig(num_envs=128, rollout_steps=25, update_epochs=10, num_minibatches=4)
     env_config = FMAConfig()
     env = FMAEnv(env_config, num_envs=config.num_envs, seed=0)
-    learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, config)
+    learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, env_config.num_agents, config)
     task = Task(division=fixed_rule(8))
     for _ in range(3):  # warm-up
         learner.update(collect(env, learner, task, config.rollout_steps)[0])

@@ -18,7 +18,7 @@ from iamappo.division import fixed_rule
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.env.core import observe
 from iamappo.mappo import MAPPOConfig
-from iamappo.mappo.trainer import MAPPO, Task, TrainingError, collect, train
+from iamappo.mappo.trainer import MAPPO, Task, TrainingError, collect, total_reward, train
 from iamappo.runlog import read_csv
 
 ENV = FMAConfig(episode_length=6)
@@ -42,26 +42,34 @@ def run(tmp: Path, config: MAPPOConfig = TINY, **kw) -> MAPPO:
     return train(ENV, config, TASK, tmp, meta(config), progress=False, **kw)
 
 
-def test_truncation_bootstraps_from_the_final_state_not_the_reset_one() -> None:
-    env = FMAEnv(ENV, num_envs=3, seed=0)
-    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, TINY)
-    rollout, finished = collect(env, learner, TASK, steps=8)  # episodes end after step 6
+@pytest.mark.parametrize("credit", ["agent", "team"])
+def test_truncation_bootstraps_from_the_final_state_not_the_reset_one(credit: str) -> None:
+    # B = N = 8 envs, staggered so that only some envs end at a step: a [B] mask broadcast
+    # against [B, N] values along the wrong axis would show here
+    config = dataclasses.replace(TINY, num_envs=8, credit=credit)
+    env = FMAEnv(ENV, num_envs=8, seed=0)
+    env.state.t = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, config)
+    rollout, finished = collect(env, learner, TASK, steps=8)  # env 0 ends after step 6
     assert rollout.done[:, 0].tolist() == [False] * 5 + [True] + [False] * 2
-    ((_, final),) = finished
-    final_state = observe(ENV, env.tables, final).state
+    assert rollout.done[5].tolist() == [True, True] + [False] * 6
+    assert rollout.value.shape == ((8, 8, 8) if credit == "agent" else (8, 8))
+    final_state = observe(ENV, env.tables, finished[-1][1]).state
     with torch.no_grad():
         want = learner.values(final_state)
-        reset_value = learner.values(rollout.state[6])
-    torch.testing.assert_close(rollout.next_value[5], want)
-    assert not torch.allclose(rollout.next_value[5], reset_value)
-    with torch.no_grad():  # inside an episode: V of the next stored state
-        torch.testing.assert_close(rollout.next_value[2], learner.values(rollout.state[3]))
+        next_stored = learner.values(rollout.state[6])
+    torch.testing.assert_close(rollout.next_value[5, :2], want[:2])
+    assert not torch.allclose(rollout.next_value[5, :2], next_stored[:2])  # not the reset state
+    # inside an episode (envs 2-7 at step 5, envs 0-5 at step 2): V of the next stored state
+    torch.testing.assert_close(rollout.next_value[5, 2:], next_stored[2:])
+    with torch.no_grad():
+        torch.testing.assert_close(rollout.next_value[2, :6], learner.values(rollout.state[3])[:6])
 
 
 def test_ratio_is_one_on_the_first_minibatch_of_the_first_epoch() -> None:
     config = dataclasses.replace(TINY, update_epochs=1, num_minibatches=1)
     env = FMAEnv(ENV, num_envs=4, seed=0)
-    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, config)
+    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, config)
     rollout, _ = collect(env, learner, TASK, steps=5)
     with torch.no_grad():
         logp = learner.actor.log_prob(learner.actor(rollout.obs), rollout.action)
@@ -90,7 +98,7 @@ def test_checkpoint_round_trip_holds_every_learning_tensor(tmp_path: Path) -> No
     learner = run(tmp_path)
     tree, saved, step = load_checkpoint(latest_checkpoint(tmp_path))
     assert step == TINY.num_iterations and saved["env_steps"] == 80
-    fresh = MAPPO(ENV.team_obs_dim, ENV.state_dim, TINY)
+    fresh = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY)
     fresh.load_tree(tree["learner"])
     for name in ("actor", "critic", "value_norm"):
         want, got = getattr(learner, name).state_dict(), getattr(fresh, name).state_dict()
@@ -168,7 +176,7 @@ def test_non_finite_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkp
 
     def poisoned(terms):
         calls["n"] += 1
-        return terms.total * (math.nan if calls["n"] > 2 * TINY.rollout_steps else 1.0)
+        return total_reward(terms) * (math.nan if calls["n"] > 2 * TINY.rollout_steps else 1.0)
 
     with pytest.raises(TrainingError, match=r"non-finite loss.*last good checkpoint"):
         train(ENV, TINY, Task(fixed_rule(8), poisoned), tmp_path, meta(TINY), progress=False)

@@ -159,13 +159,17 @@ def _observe(config, p, v, p_e, v_e, pattern):
 
 
 def _rewards(config, p, p_e, pattern):
-    """One env's (R_f, R_a, R_e, R_at) and (collisions, out_of_area)."""
-    groups = []
+    """One env's (R_f, R_a, R_e, R_at), (collisions, out_of_area) and per-agent shares.
+
+    Shares: a group's R_f split evenly among the agents that chose it, R_at evenly among all.
+    """
+    groups, chosen = [], []
     for i in range(len(p)):
         g = frozenset(_team(config, i, pattern[i]))
+        chosen.append(g)
         if g not in groups:
             groups.append(g)
-    centres = []
+    centres, group_f = [], {}
     r_f = 0.0
     for g in groups:
         members = sorted(g)
@@ -174,22 +178,28 @@ def _rewards(config, p, p_e, pattern):
         centres.append((cx, cy))
         shape = [(p[j][0] - cx, p[j][1] - cy) for j in members]
         err = _hausdorff(shape, _template(config, len(members)))
-        r_f -= config.k_f * max(err - config.phi_f, 0.0)
+        group_f[g] = -config.k_f * max(err - config.phi_f, 0.0)
+        r_f += group_f[g]
     r_at = 0.0
     for a in range(len(centres)):
         for b in range(len(centres)):
             if a != b:
                 r_at -= _norm(centres[a][0] - centres[b][0], centres[a][1] - centres[b][1])
-    r_a, out, hits = 0.0, 0, 0
-    for q in p:
+    r_a, out, hits, shares = 0.0, 0, 0, []
+    for i, q in enumerate(p):
+        share_f = group_f[chosen[i]] / chosen.count(chosen[i])
+        share_a = share_e = 0.0
         r = _norm(q[0], q[1])
         if r > config.target_radius:
             out += 1
-            r_a -= min(config.k_a * math.exp(config.alpha * r), config.phi_m)
+            share_a = -min(config.k_a * math.exp(config.alpha * r), config.phi_m)
+            r_a += share_a
         if _norm(q[0] - p_e[0], q[1] - p_e[1]) < config.evasion_radius:
             hits += 1
+            share_e = -config.k_e
+        shares.append([share_f, share_a, share_e, r_at / len(p)])
     r_e = -config.k_e * hits
-    return (r_f, r_a, r_e, r_at), (hits, out)
+    return (r_f, r_a, r_e, r_at), (hits, out), shares
 
 
 def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> dict:
@@ -205,7 +215,7 @@ def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> 
         p, v = _agent_physics(config, s["p"][b], s["v"][b], action[b], pattern[b])
         p_e, v_e = _adversary(config, s["p"][b], s["p_e"][b])
         obs = _observe(config, p, v, p_e, v_e, pattern[b])
-        terms, (hits, out_of_area) = _rewards(config, p, p_e, pattern[b])
+        terms, (hits, out_of_area), shares = _rewards(config, p, p_e, pattern[b])
         total = terms[0] + terms[1] + terms[2]
         lost = sum(sum(row) for row in obs["team_lost"])
         switches = sum(int(c != c0) for c, c0 in zip(pattern[b], s["pattern"][b], strict=True))
@@ -230,6 +240,7 @@ def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> 
         for key, value in zip(("formation", "area", "evasion", "alternative"), terms, strict=True):
             put("rewards." + key, value)
         put("rewards.total", total)
+        put("rewards.agent", shares)
         for key, value in zip(
             ("collisions", "disconnections", "out_of_area", "switches"), events, strict=True
         ):
@@ -436,6 +447,8 @@ def test_hand_computed_step() -> None:
         distances 1.5 + 1.5 + 3 = 6, R_at = -12. Agent 0's team slots hold agents 1..7, of
         which 4, 5, 7 are beyond 2 m of (-0.8, 0): 3 disconnections. Adversary at (0, 20):
         no collisions, nothing out of area.
+    Per-agent shares: env 2's all-8 group is chosen by agent 0 alone, so agent 0 carries its
+    whole R_f; R_at is split evenly (-1.5 each); each colliding agent carries -20 of R_e.
     """
     config = FMAConfig()
     octagon = _polygon(8, 0.95, 8.0, 0.0)
@@ -477,6 +490,22 @@ def test_hand_computed_step() -> None:
     check(events.out_of_area, [5, 0, 0])
     check(events.switches, [0, 8, 1])
     check(obs.neighbours.sum((-1, -2)), [56, 26, 26])
+    share = rewards.agent
+    check(share[2, :, 0], [-(math.sqrt(1.64) - 0.75)] + [0.0] * 7)
+    check(share[:, :, 3], [[0.0] * 8, [-0.75] * 8, [-1.5] * 8])
+    check(share[1, :, 2], [-20.0] * 4 + [0.0] * 4)
+    outside = [math.hypot(x, y) > 8 for x, y in octagon]
+    check(
+        share[0, :, 1],
+        [
+            -0.3 * math.exp(0.5 * math.hypot(x, y)) * o
+            for (x, y), o in zip(octagon, outside, strict=True)
+        ],
+    )
+    for k, total in enumerate(
+        (rewards.formation, rewards.area, rewards.evasion, rewards.alternative)
+    ):
+        check(share[..., k].sum(-1), total.double().tolist())
     assert obs.team_lost[2, 0].tolist() == [False, False, False, True, True, False, True]
     assert obs.team_mask[2, 0].tolist() == [True, True, True, False, False, True, False]
     assert not obs.team_mask[2, 1:, 3:].any()  # pattern-4 agents: only 3 real slots

@@ -102,13 +102,16 @@ class GaussianActor(nn.Module):
 
 
 class Critic(nn.Module):
-    """V(s): ``forward(state [..., state_dim]) -> value [...]`` in normalised value units, on raw
-    states normalised by the running statistics ``state_norm``."""
+    """V(s): ``forward(state [..., state_dim]) -> value [...]`` (or ``[..., heads]`` with
+    ``heads > 1``: one value per agent) in normalised value units, on raw states normalised by
+    the running statistics ``state_norm``."""
 
-    def __init__(self, state_dim: int, hidden: Sequence[int]) -> None:
+    def __init__(self, state_dim: int, hidden: Sequence[int], heads: int = 1) -> None:
         super().__init__()
+        self.heads = heads
         self.state_norm = RunningMeanStd((state_dim,))
-        self.value = MLP(state_dim, hidden, 1, out_gain=1.0)
+        self.value = MLP(state_dim, hidden, heads, out_gain=1.0)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return self.value(self.state_norm.normalize(state)).squeeze(-1)
+        value = self.value(self.state_norm.normalize(state))
+        return value.squeeze(-1) if self.heads == 1 else value

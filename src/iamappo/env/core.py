@@ -80,6 +80,7 @@ class RewardTerms:
     area: torch.Tensor  # [B] R_a
     evasion: torch.Tensor  # [B] R_e
     alternative: torch.Tensor  # [B] R_at, eq. (vf)
+    agent: torch.Tensor  # [B, N, 4] each agent's share of (R_f, R_a, R_e, R_at); sums to them
 
 
 @dataclasses.dataclass
@@ -277,9 +278,10 @@ def group_geometry(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Groups of the teammate matrix under per-agent formation indices ``kidx [B, N]``.
 
-    Returns (present [B, G] bool, centre [B, G, 2], Hausdorff error [B, G]). A group exists iff at
-    least one agent chose it: agent i with pattern c belongs to {i} U m_i^c, so agents that disagree
-    give overlapping groups, and each existing group counts once.
+    Returns (present [B, G] bool, centre [B, G, 2], Hausdorff error [B, G], each agent's chosen
+    group [B, N] long). A group exists iff at least one agent chose it: agent i with pattern c
+    belongs to {i} U m_i^c, so agents that disagree give overlapping groups, and each existing
+    group counts once.
     """
     b, n = kidx.shape
     centres, errors = [], []
@@ -295,9 +297,10 @@ def group_geometry(
     gid = tables.group_id.view(-1).index_select(
         0, (kidx * n + torch.arange(n, device=p.device)).view(-1)
     )
+    gid = gid.view(b, n)
     present = torch.zeros(b, tables.num_groups, dtype=torch.bool, device=p.device)
-    present.scatter_(1, gid.view(b, n), True)
-    return present, torch.cat(centres, dim=1), torch.cat(errors, dim=1)
+    present.scatter_(1, gid, True)
+    return present, torch.cat(centres, dim=1), torch.cat(errors, dim=1), gid
 
 
 def rewards_and_events(
@@ -313,23 +316,34 @@ def rewards_and_events(
     ``kidx [B, N]``, the formation index of ``state.pattern``, is recomputed when not given.
     """
     kidx = tables.pattern_index(state.pattern) if kidx is None else kidx
-    present, centre, error = group_geometry(tables, state.p, kidx)
+    present, centre, error, gid = group_geometry(tables, state.p, kidx)
     # eq. (rform), per existing group, summed
-    r_f = -config.k_f * (present * (error - config.phi_f).clamp_min(0.0)).sum(-1)
+    group_f = -config.k_f * present * (error - config.phi_f).clamp_min(0.0)  # [B, G]
+    r_f = group_f.sum(-1)
     # target area: -k_a exp(alpha ||p_i||) outside r_T, each capped at phi_m
     radius = norm(state.p)
     outside = radius > config.target_radius
-    penalty = (config.k_a * torch.exp(config.alpha * radius)).clamp(max=config.phi_m)
-    r_a = -(penalty * outside).sum(-1)
+    agent_a = -(config.k_a * torch.exp(config.alpha * radius)).clamp(max=config.phi_m) * outside
     # eq. (reward sum): agents within delta_safe of the adversary
     to_adversary = square_distance(state.p, state.p_e.unsqueeze(1)).squeeze(-1)
-    collisions = (to_adversary < config.evasion_radius**2).sum(-1)
-    r_e = -config.k_e * collisions
+    hit = to_adversary < config.evasion_radius**2  # [B, N]
+    collisions = hit.sum(-1)
     # eq. (vf): - sum over ordered pairs of distinct existing groups of centre distances
     pair = present.unsqueeze(-1) & present.unsqueeze(-2)
     r_at = -(pairwise_distance(centre) * pair).sum((-1, -2))
+    # shares: a group's R_f split equally among the agents that chose it, R_at equally
+    choosers = torch.zeros_like(group_f).scatter_add_(1, gid, torch.ones_like(radius))
+    agent_f = (group_f / choosers.clamp_min(1.0)).gather(1, gid)
+    agent_e = -config.k_e * hit.to(radius.dtype)
+    agent_at = (r_at / radius.shape[-1]).unsqueeze(-1).expand_as(radius)
+    r_a, r_e = agent_a.sum(-1), -config.k_e * collisions
     rewards = RewardTerms(
-        total=r_f + r_a + r_e, formation=r_f, area=r_a, evasion=r_e, alternative=r_at
+        total=r_f + r_a + r_e,
+        formation=r_f,
+        area=r_a,
+        evasion=r_e,
+        alternative=r_at,
+        agent=torch.stack([agent_f, agent_a, agent_e, agent_at], dim=-1),
     )
     events = Events(
         collisions=collisions,

@@ -43,6 +43,11 @@ class MAPPOConfig(ConfigBase):
     """Hidden widths of actor and critic."""
     init_log_std: float = -0.5
     """Initial log std of the Gaussian policy."""
+    credit: str = "agent"
+    """``agent``: each agent learns from its own share of R (its R_a and R_e terms and its
+    group's R_f split among the group), with a critic that gives one value per agent;
+    ``team``: every agent learns from the shared R(t) with one value per env. The shares sum
+    to R(t), so both optimise the paper's reward; see docs/assumptions.md."""
     value_norm: bool = True
     """Train the critic on returns normalised by their running mean and std."""
     seed: int = 0
@@ -67,6 +72,7 @@ class MAPPOConfig(ConfigBase):
         for name in ("clip_coef", "value_clip", "actor_lr", "critic_lr", "max_grad_norm"):
             need(getattr(self, name) > 0, name, "must be > 0")
         need(self.ent_coef >= 0, "ent_coef", "must be >= 0")
+        need(self.credit in ("agent", "team"), "credit", "'agent' or 'team'")
         need(self.lr_schedule in ("linear", "constant"), "lr_schedule", "'linear' or 'constant'")
         need(
             len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),

@@ -1,8 +1,9 @@
 """The MAPPO trainer: collect rollouts on the batched env, then clipped-surrogate updates.
 
 One actor is shared by the homogeneous agents and sees h'_i (the teammate layout of its pattern);
-one centralised critic sees the global state s (CTDE). All agents share the reward, so the
-critic gives one value per env and every agent of an env shares its advantage.
+one centralised critic sees the global state s (CTDE). With ``credit="agent"`` (default) each
+agent learns from its own share of R(t) and the critic gives one value per agent; with
+``credit="team"`` all agents learn from the shared R(t), one value per env.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from iamappo.runlog import RunLog
 log = logging.getLogger(__name__)
 
 RewardFn = Callable[[RewardTerms], torch.Tensor]
+"""``reward(terms) -> [B, N]``: each agent's share of the reward a run optimises."""
 
 EPISODE_COLUMNS = (
     "episode/R",
@@ -69,15 +71,15 @@ class TrainingError(RuntimeError):
 
 
 def total_reward(terms: RewardTerms) -> torch.Tensor:
-    """R(t), the paper's reward."""
-    return terms.total
+    """Each agent's share of R(t), the paper's reward."""
+    return terms.agent[..., :3].sum(-1)
 
 
 REWARDS: dict[str, RewardFn] = {
     "R": total_reward,
-    "R_f": lambda terms: terms.formation,
-    "R_a": lambda terms: terms.area,
-    "R_e": lambda terms: terms.evasion,
+    "R_f": lambda terms: terms.agent[..., 0],
+    "R_a": lambda terms: terms.agent[..., 1],
+    "R_e": lambda terms: terms.agent[..., 2],
 }
 """Rewards a run can optimise by name: the paper's R, or one of its terms alone (ablations)."""
 
@@ -98,21 +100,22 @@ class Rollout:
     state: torch.Tensor  # [T, B, state_dim] s
     action: torch.Tensor  # [T, B, N, 2]
     logp: torch.Tensor  # [T, B, N] log pi_old(a | o)
-    value: torch.Tensor  # [T, B] V_old(s), normalised units
-    reward: torch.Tensor  # [T, B]
-    next_value: torch.Tensor  # [T, B] bootstrap value after t (denormalised), 0 if terminated
+    value: torch.Tensor  # [T, B, N] (agent credit) or [T, B] (team) V_old(s), normalised units
+    reward: torch.Tensor  # like value
+    next_value: torch.Tensor  # like value: bootstrap after t (denormalised), 0 if terminated
     done: torch.Tensor  # [T, B] bool
 
 
 class MAPPO:
     """Everything that learns: actor, critic, their optimisers, the value normaliser, the RNGs."""
 
-    def __init__(self, obs_dim: int, state_dim: int, config: MAPPOConfig) -> None:
+    def __init__(self, obs_dim: int, state_dim: int, num_agents: int, config: MAPPOConfig) -> None:
         self.config = config
         dev = torch.device(config.device)
         torch.manual_seed(config.seed)
         self.actor = GaussianActor(obs_dim, 2, config.hidden_sizes, config.init_log_std).to(dev)
-        self.critic = Critic(state_dim, config.hidden_sizes).to(dev)
+        heads = num_agents if config.credit == "agent" else 1
+        self.critic = Critic(state_dim, config.hidden_sizes, heads).to(dev)
         self.value_norm = RunningMeanStd().to(dev)
         self.actor_opt = torch.optim.Adam(
             self.actor.parameters(), lr=config.actor_lr, eps=1e-5, fused=True
@@ -147,7 +150,12 @@ class MAPPO:
         c = self.config
         old_values = self.denormalize(rollout.value)
         advantages, returns = compute_gae(
-            rollout.reward, old_values, rollout.next_value, rollout.done, c.gamma, c.gae_lambda
+            rollout.reward,
+            old_values,
+            rollout.next_value,
+            per_env(rollout.done, rollout.value),
+            c.gamma,
+            c.gae_lambda,
         )
         if c.value_norm:
             self.value_norm.update(returns)
@@ -160,9 +168,9 @@ class MAPPO:
         action = rollout.action.reshape(flat, n, 2)
         logp_old = rollout.logp.reshape(flat, n)
         state = rollout.state.reshape(flat, -1)
-        v_old = rollout.value.reshape(flat)
-        adv = advantages.reshape(flat)
-        target = targets.reshape(flat)
+        v_old = rollout.value.reshape(flat, -1)  # [flat, N] or [flat, 1]
+        adv = advantages.reshape(flat, -1)
+        target = targets.reshape(flat, -1)
         size = flat // c.num_minibatches
         stats: dict[str, list[float]] = {k: [] for k in ("pg", "v", "kl", "clip")}
         for _ in range(c.update_epochs):
@@ -208,15 +216,16 @@ class MAPPO:
         stats: dict[str, list[float]],
     ) -> None:
         c = self.config
-        # policy: clipped surrogate, each agent a sample, advantages shared within an env
-        adv = ((adv - adv.mean()) / (adv.std() + 1e-8)).unsqueeze(-1)  # [M, 1]
+        # policy: clipped surrogate, each agent a sample; [M, 1] advantages (team credit) are
+        # shared by the agents of an env
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         logp = self.actor.log_prob(self.actor(obs), action)  # [M, N]
         logratio = logp - logp_old
         ratio = logratio.exp()
         pg_loss = -torch.min(ratio * adv, ratio.clamp(1 - c.clip_coef, 1 + c.clip_coef) * adv)
         actor_loss = pg_loss.mean() - c.ent_coef * self.actor.entropy()
         # value: PPO2-style clipped loss in normalised units
-        v = self.critic(state)
+        v = self.critic(state).reshape(v_old.shape)
         v_clipped = v_old + (v - v_old).clamp(-c.value_clip, c.value_clip)
         value_loss = 0.5 * torch.max((v - target) ** 2, (v_clipped - target) ** 2).mean()
         if not (torch.isfinite(actor_loss) and torch.isfinite(value_loss)):
@@ -262,6 +271,11 @@ class MAPPO:
         self.minibatch_rng.set_state(tree["rng"]["minibatch"])
 
 
+def per_env(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``mask [T?, B]`` viewed to broadcast against ``like`` (``[..., B]`` or ``[..., B, N]``)."""
+    return mask.view(*mask.shape, *([1] * (like.dim() - mask.dim())))
+
+
 def collect(
     env: FMAEnv,
     learner: MAPPO,
@@ -285,9 +299,13 @@ def collect(
             value = learner.critic(state)
             result = env.step(action, pattern)
             next_value = torch.zeros_like(value)
+            reward = task.reward(result.reward)
+            if learner.config.credit == "team":
+                reward = reward.sum(-1)
             if bool(result.done.any()):
-                final = learner.values(result.final_obs.state) * (~result.terminated)
-                next_value = torch.where(result.done, final, next_value)
+                alive = per_env(~result.terminated, value)
+                final = learner.values(result.final_obs.state) * alive
+                next_value = torch.where(per_env(result.done, value), final, next_value)
                 whole = result.done if partial is None else result.done & ~partial
                 finished.append((whole, result.final_state))
                 if partial is not None:
@@ -298,7 +316,7 @@ def collect(
                 ("action", action),
                 ("logp", logp),
                 ("value", value),
-                ("reward", task.reward(result.reward)),
+                ("reward", reward),
                 ("next_value", next_value),
                 ("done", result.done),
             ):
@@ -307,7 +325,7 @@ def collect(
         values = torch.stack(records["value"])
         after = torch.cat([values[1:], learner.critic(env.obs.state)[None]])
         after = learner.denormalize(after)
-        done = torch.stack(records["done"])
+        done = per_env(torch.stack(records["done"]), values)
         next_value = torch.where(done, torch.stack(records["next_value"]), after)
     rollout = Rollout(
         **{k: torch.stack(v) for k, v in records.items() if k != "next_value"},
@@ -353,7 +371,7 @@ def train(
         env_config.episode_length, (config.num_envs,), generator=env.generator, device=env.device
     )
     partial = env.state.t > 0
-    learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, config)
+    learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, env_config.num_agents, config)
     iteration = 0
     checkpoint = latest_checkpoint(run_dir)
     if checkpoint is not None and not resume:
