@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
 
+from iamappo.artifacts import POLICY_FILE as POLICY_FILE
+from iamappo.artifacts import POLICY_META as POLICY_META
+from iamappo.artifacts import actor_spec, load_actor, save_actor
 from iamappo.checkpoint import CheckpointError
 from iamappo.division import DivisionRule, fixed_rule
 from iamappo.env.config import ConfigError, FMAConfig
@@ -22,8 +22,7 @@ from iamappo.mappo.trainer import REWARDS, Task, train
 from iamappo.networks import GaussianActor
 from iamappo.rollout import Episode, Policy, heuristic_policy, random_policy, rollout
 
-POLICY_FILE = "policy.safetensors"
-POLICY_META = "policy.json"
+STAGE = "teacher"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,7 +79,7 @@ def train_teacher(
     ``out_dir`` also holds ``checkpoints/``, ``metrics.csv`` and ``tensorboard/``.
     """
     out = Path(out_dir)
-    meta = {"stage": "teacher", **config.to_dict()}
+    meta = {"stage": STAGE, **config.to_dict()}
     learner = train(
         config.env,
         config.mappo,
@@ -94,35 +93,29 @@ def train_teacher(
     return out
 
 
-def save_policy(out_dir: Path, actor: GaussianActor, meta: dict[str, Any]) -> None:
-    """Actor weights (safetensors) and their description (JSON), each written atomically."""
-    weights = {k: v.detach().cpu().contiguous() for k, v in actor.state_dict().items()}
-    tmp = out_dir / f".{POLICY_FILE}.tmp"
-    save_file(weights, str(tmp))
-    os.replace(tmp, out_dir / POLICY_FILE)
-    tmp = out_dir / f".{POLICY_META}.tmp"
-    tmp.write_text(json.dumps(meta, indent=2))
-    os.replace(tmp, out_dir / POLICY_META)
+def save_policy(out_dir: str | Path, actor: GaussianActor, meta: dict[str, Any]) -> None:
+    """The stage's artifact, ``policy.safetensors`` + ``policy.json`` (:mod:`iamappo.artifacts`).
+
+    ``meta`` is ``{"stage": "teacher", **TeacherConfig.to_dict()}``.
+    """
+    save_actor(out_dir, actor, meta)
 
 
 def load_policy(run_dir: str | Path, device: str = "cpu") -> tuple[GaussianActor, dict[str, Any]]:
-    """(actor, its JSON description) from a stage directory; never executes code."""
-    run = Path(run_dir)
-    try:
-        meta = json.loads((run / POLICY_META).read_text())
-        weights = load_file(str(run / POLICY_FILE), device=device)
-    except Exception as err:  # missing files, bad JSON, or a file safetensors refuses
-        raise CheckpointError(
-            f"{run}: no readable {POLICY_FILE} + {POLICY_META} ({err}); train the stage first"
-        ) from err
+    """(actor, its description ``{"stage", **TeacherConfig.to_dict()}``); never executes code.
+
+    Raises CheckpointError as :func:`iamappo.artifacts.load_actor`, and if the network
+    contradicts the recorded TeacherConfig (observation size or hidden sizes).
+    """
+    actor, meta = load_actor(run_dir, stage=STAGE, device=device)
     config = TeacherConfig.from_dict({k: v for k, v in meta.items() if k != "stage"})
-    actor = GaussianActor(
-        config.env.team_obs_dim, 2, config.mappo.hidden_sizes, config.mappo.init_log_std
-    ).to(device)
-    try:
-        actor.load_state_dict(weights)
-    except RuntimeError as err:
-        raise CheckpointError(f"{run}: weights do not match {POLICY_META}: {err}") from err
+    spec = actor_spec(actor)
+    expected = {"obs_dim": config.env.team_obs_dim, "hidden_sizes": list(config.mappo.hidden_sizes)}
+    if {k: spec[k] for k in expected} != expected:
+        raise CheckpointError(
+            f"{Path(run_dir) / POLICY_META} contradicts itself: its TeacherConfig implies the "
+            f"network {expected}, its network is {spec}; train the stage again"
+        )
     return actor, meta
 
 
