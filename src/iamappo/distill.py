@@ -1,0 +1,503 @@
+"""Stage 2: policy distillation of the teachers into one mixed-formation student (paper III-B).
+
+Every teacher pi^c plays its own formation F_c with its mean action; each agent-step's pair
+(h'_i, a_c) goes into the replay memory B, which keeps the newest Lambda pairs of each formation
+(B = <(o_1, a_1), ..., (o_C, a_C)>_{x Lambda}). h'_i is already zero-padded to max(C) - 1 teammate
+slots for every formation, so one student pi_s takes them all. pi_s (a GaussianActor with the
+teachers' input layout, so it plugs into ``teachers.actor_policy`` and into MAPPO fine-tuning)
+is fitted by the MSE of eq. (distillation update) between its mean and the teacher's action.
+See docs/distillation.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import logging
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from iamappo.artifacts import (
+    POLICY_META,
+    actor_spec,
+    artifact_id,
+    check_upstream,
+    load_actor,
+    save_actor,
+)
+from iamappo.checkpoint import (
+    CheckpointError,
+    check_compatible,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from iamappo.configbase import ConfigBase, ConfigError
+from iamappo.division import fixed_rule
+from iamappo.env.config import FMAConfig
+from iamappo.env.fma import FMAEnv
+from iamappo.mappo.trainer import TrainingError
+from iamappo.networks import GaussianActor
+from iamappo.rollout import Policy, rollout
+from iamappo.runlog import RunLog
+from iamappo.teachers import TeacherConfig, actor_policy, evaluate, load_policy, summarise
+
+log = logging.getLogger(__name__)
+
+STAGE = "student"
+BAR = 0.9
+"""The student's mean R must be at least 90 % of its teacher's: R_s >= R_c / BAR (R <= 0)."""
+
+TeacherDirs = Mapping[int, str | Path] | Sequence[str | Path]
+"""Teacher run directories, by formation size c or as a list (each artifact records its c)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DistillConfig(ConfigBase):
+    """Policy distillation, eq. (distillation update); defaults are those we ship."""
+
+    episodes_per_teacher: int = 64
+    """Episodes of T steps each teacher plays in its own formation to fill the replay memory."""
+    holdout_episodes: int = 8
+    """Further episodes per teacher (seed + 1), never trained on: the held-out loss."""
+    num_envs: int = 64
+    """B, episodes played in parallel while collecting."""
+    capacity: int = 102_400
+    """Lambda: pairs (h'_i, a_c) the replay memory keeps per formation, the newest (FIFO). One
+    pair per agent-step: 64 episodes x 200 steps x 8 agents = 102,400."""
+    epochs: int = 100
+    """Passes over the replay memory."""
+    batch_size: int = 1024
+    """Pairs per gradient step, all formations mixed, drawn without replacement per epoch."""
+    lr: float = 1e-3
+    """Adam learning rate (constant)."""
+    hidden_sizes: tuple[int, ...] | None = None
+    """Hidden widths of pi_s; None: the teachers' (which must then agree)."""
+    seed: int = 0
+    """Seed of the collection envs (the held-out ones use seed + 1), the student's
+    initialisation and the minibatch order."""
+    device: str = "cpu"
+    """Torch device of the teachers, the envs and the student."""
+    checkpoint_every: int = 10
+    """Epochs between checkpoints (the last epoch always saves)."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept on disk."""
+
+    def __post_init__(self) -> None:
+        if self.hidden_sizes is not None:
+            object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+        need = self.need
+        for name in ("episodes_per_teacher", "holdout_episodes", "num_envs", "capacity"):
+            need(getattr(self, name) >= 1, name, "must be >= 1")
+        for name in ("epochs", "batch_size", "checkpoint_every", "keep_checkpoints"):
+            need(getattr(self, name) >= 1, name, "must be >= 1")
+        need(self.lr > 0, "lr", "must be > 0")
+        need(
+            self.hidden_sizes is None
+            or (len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes)),
+            "hidden_sizes",
+            "None (the teachers') or at least one layer, widths >= 1",
+        )
+
+
+class ReplayMemory:
+    """The newest ``capacity`` pairs (h'_i ``[obs_dim]``, a ``[act_dim]``), first in first out.
+
+    :meth:`add` stores a batch ``[M, ...]`` with one scatter (no loop over samples); storage grows
+    by doubling up to ``capacity``, then wraps around, overwriting the oldest pairs.
+    """
+
+    def __init__(
+        self, capacity: int, obs_dim: int, act_dim: int = 2, device: str | torch.device = "cpu"
+    ) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity={capacity}: must be >= 1")
+        self.capacity = capacity
+        self.obs = torch.zeros((0, obs_dim), device=device)  # [storage, obs_dim]
+        self.action = torch.zeros((0, act_dim), device=device)  # [storage, act_dim]
+        self.added = 0  # pairs ever added
+
+    def __len__(self) -> int:
+        return min(self.added, self.capacity)
+
+    def add(self, obs: torch.Tensor, action: torch.Tensor) -> None:
+        """Append ``obs [M, obs_dim]`` and ``action [M, act_dim]``, dropping the oldest."""
+        if obs.shape[0] != action.shape[0]:
+            raise ValueError(f"obs has {obs.shape[0]} rows, action {action.shape[0]}")
+        m = obs.shape[0]
+        kept = min(m, self.capacity)
+        self.added += m - kept  # a batch larger than the memory keeps only its newest rows
+        self._reserve(min(self.added + kept, self.capacity))
+        idx = (self.added + torch.arange(kept, device=self.obs.device)) % self.capacity
+        self.obs[idx] = obs[m - kept :].to(self.obs)
+        self.action[idx] = action[m - kept :].to(self.action)
+        self.added += kept
+
+    def contents(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(obs [len, obs_dim], action [len, act_dim])``, oldest first."""
+        n = len(self)
+        idx = (self.added - n + torch.arange(n, device=self.obs.device)) % self.capacity
+        return self.obs[idx], self.action[idx]
+
+    def _reserve(self, rows: int) -> None:
+        size = self.obs.shape[0]
+        if rows <= size:
+            return
+        # below capacity nothing has wrapped yet: rows [0, size) are the pairs in order
+        size = min(self.capacity, max(rows, 2 * size))
+        for name in ("obs", "action"):
+            old = getattr(self, name)
+            new = old.new_zeros((size, old.shape[1]))
+            new[: old.shape[0]] = old
+            setattr(self, name, new)
+
+
+@dataclasses.dataclass(frozen=True)
+class Teachers:
+    """The loaded teachers pi^c, one per formation of their common env, in ``env.formations``
+    order."""
+
+    env: FMAConfig
+    actors: dict[int, GaussianActor]  # by formation size c
+    ids: dict[int, dict[str, Any]]  # artifacts.artifact_id of each
+    device: str
+
+
+def load_teachers(teacher_dirs: TeacherDirs, device: str = "cpu") -> Teachers:
+    """Load one teacher per formation of their common env; raise CheckpointError otherwise.
+
+    Refused, with the directories named: a teacher recorded under another formation than its
+    key, two teachers of one formation, teachers trained on different env configs, a formation
+    of ``env.formations`` without a teacher.
+    """
+    items = (
+        [(int(c), Path(d)) for c, d in teacher_dirs.items()]
+        if isinstance(teacher_dirs, Mapping)
+        else [(None, Path(d)) for d in teacher_dirs]
+    )
+    if not items:
+        raise CheckpointError("no teachers given: pass one teacher run directory per formation")
+    loaded: dict[int, tuple[Path, GaussianActor, TeacherConfig]] = {}
+    for key, path in items:
+        actor, meta = load_policy(path, device=device)
+        config = TeacherConfig.from_dict({k: v for k, v in meta.items() if k != "stage"})
+        c = config.formation
+        if key is not None and key != c:
+            raise CheckpointError(f"{path} is a teacher of F{c}, given as the teacher of F{key}")
+        if c in loaded:
+            raise CheckpointError(
+                f"two teachers of F{c}: {loaded[c][0]} and {path}; pass one per formation"
+            )
+        loaded[c] = (path, actor, config)
+    (first, _, base), *others = loaded.values()
+    for path, _, config in others:
+        if config.env != base.env:
+            fields = [
+                f.name
+                for f in dataclasses.fields(FMAConfig)
+                if getattr(config.env, f.name) != getattr(base.env, f.name)
+            ]
+            raise CheckpointError(
+                f"the teachers were trained on different env configs: {first} and {path} "
+                f"differ in {fields}; distil teachers of one env"
+            )
+    missing = [c for c in base.env.formations if c not in loaded]
+    if missing:
+        raise CheckpointError(
+            f"no teacher for formation(s) {missing}: pass one teacher for each of "
+            f"env.formations={base.env.formations}"
+        )
+    order = base.env.formations
+    return Teachers(
+        env=base.env,
+        actors={c: loaded[c][1] for c in order},
+        ids={c: artifact_id(loaded[c][0]) for c in order},
+        device=device,
+    )
+
+
+def collect(
+    teachers: Teachers, episodes: int, capacity: int, num_envs: int = 64, seed: int = 0
+) -> dict[int, ReplayMemory]:
+    """Fill one :class:`ReplayMemory` per formation c with teacher c's play in fixed F_c.
+
+    Each teacher plays ``episodes`` whole episodes, ``num_envs`` at a time, acting with its mean
+    action (``teachers.actor_policy``) on h'_i = ``env.observe_team(pattern)[0]``; every
+    agent-step stores (h'_i ``[obs_dim]``, raw mean action ``[2]``). The envs are seeded with
+    ``seed`` and their generator runs on across batches. Returns ``{c: memory}``.
+    """
+    memories: dict[int, ReplayMemory] = {}
+    env = FMAEnv(teachers.env, num_envs=min(num_envs, episodes), device=teachers.device)
+    for c, actor in teachers.actors.items():
+        memory = ReplayMemory(capacity, teachers.env.team_obs_dim, device=teachers.device)
+        for start in range(0, episodes, env.num_envs):
+            kept = min(env.num_envs, episodes - start)  # the last batch may need fewer envs
+            policy = _recorder(actor_policy(actor), memory, kept)
+            rollout(env, policy, fixed_rule(c), seed=seed if start == 0 else None)
+        memories[c] = memory
+    return memories
+
+
+def _recorder(policy: Policy, memory: ReplayMemory, envs: int) -> Policy:
+    """``policy``, storing (h'_i, action) of the first ``envs`` envs in ``memory`` each step."""
+
+    def recording(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
+        action = policy(env, pattern)
+        obs = env.observe_team(pattern)[0]
+        memory.add(obs[:envs].flatten(0, 1), action[:envs].flatten(0, 1))
+        return action
+
+    return recording
+
+
+def distillation_loss(student_mean: torch.Tensor, teacher_action: torch.Tensor) -> torch.Tensor:
+    """eq. (distillation update): mean over pairs and action dims of (mu_s - clip(a_c))^2.
+
+    The target is the teacher's mean clipped to the env's action box [-1, 1]: what the env
+    executes (see docs/distillation.md). ``student_mean``, ``teacher_action``: ``[..., 2]``.
+    """
+    return ((student_mean - teacher_action.clamp(-1.0, 1.0)) ** 2).mean()
+
+
+def train_student(
+    config: DistillConfig,
+    teacher_dirs: TeacherDirs,
+    out_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Distil the teachers into pi_s; write ``out_dir/policy.safetensors`` + ``policy.json``.
+
+    ``out_dir`` also holds ``checkpoints/`` (per ``checkpoint_every`` epochs), ``metrics.csv``
+    and ``tensorboard/`` (train loss and held-out loss per formation, per epoch). A directory
+    that holds a run is refused unless ``resume``; resuming continues from its newest checkpoint
+    bit-identically on CPU, after collecting the replay memory again from the seeded teachers
+    and checking it equals the recorded one (sha256). Raises CheckpointError for unusable
+    teachers or a resume under another configuration, TrainingError on a non-finite loss.
+    """
+    out = Path(out_dir)
+    checkpoint = latest_checkpoint(out)
+    if not resume and (checkpoint is not None or (out / POLICY_META).exists()):
+        raise TrainingError(f"{out} already holds a run: pass resume=True or use a new dir")
+    if resume and checkpoint is None:
+        log.info("no checkpoint in %s: starting from scratch", out)
+    teachers = load_teachers(teacher_dirs, config.device)
+    hidden = _student_hidden(config, teachers)
+
+    # collect: the replay memory B, and held-out pairs from other episodes
+    replay = collect(
+        teachers, config.episodes_per_teacher, config.capacity, config.num_envs, config.seed
+    )
+    holdout_pairs = config.holdout_episodes * teachers.env.episode_length * teachers.env.num_agents
+    holdout = collect(
+        teachers, config.holdout_episodes, holdout_pairs, config.num_envs, config.seed + 1
+    )
+    obs, target = (torch.cat(x) for x in zip(*(m.contents() for m in replay.values()), strict=True))
+    run_meta = {
+        "stage": STAGE,
+        "env": teachers.env.to_dict(),
+        "config": config.to_dict(),
+        "teachers": {str(c): _identity(i) for c, i in teachers.ids.items()},
+        "replay_sha256": _digest(obs, target),
+    }
+
+    student = _new_student(teachers, hidden, obs, config.seed)
+    optimizer = torch.optim.Adam(student.mean.parameters(), lr=config.lr)
+    order_rng = torch.Generator("cpu").manual_seed(config.seed + 1)
+    epoch = 0
+    if checkpoint is not None:
+        tree, meta, epoch = load_checkpoint(checkpoint)
+        check_compatible(meta["run"], run_meta, what="run configuration")
+        student.load_state_dict(tree["student"])
+        optimizer.load_state_dict(tree["optimizer"])
+        order_rng.set_state(tree["order_rng"])
+    columns = ["loss/distill", "holdout/mse", *(f"holdout/mse_F{c}" for c in replay)]
+    runlog = RunLog(out, columns, resume_step=epoch or None)
+    bar = tqdm(total=config.epochs, initial=epoch, disable=not progress, desc="distil", unit="ep")
+    try:
+        # update: epochs of minibatch steps on the MSE of eq. (distillation update)
+        while epoch < config.epochs:
+            loss = _epoch(student, optimizer, obs, target, config.batch_size, order_rng)
+            epoch += 1
+            metrics = {"loss/distill": loss, **_holdout_metrics(student, holdout)}
+            runlog.log(epoch, metrics)
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.2e}")
+            if epoch % config.checkpoint_every == 0 or epoch == config.epochs:
+                tree = {
+                    "student": student.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "order_rng": order_rng.get_state(),
+                }
+                meta = {"run": run_meta, "metrics": metrics}
+                save_checkpoint(out, epoch, tree, meta, keep=config.keep_checkpoints)
+    finally:
+        bar.close()
+        runlog.close()
+    artifact = {
+        **run_meta,
+        "teachers": {str(c): i for c, i in teachers.ids.items()},
+        "holdout_mse": _holdout_metrics(student, holdout),
+    }
+    save_actor(out, student, artifact)
+    return out
+
+
+def _student_hidden(config: DistillConfig, teachers: Teachers) -> tuple[int, ...]:
+    if config.hidden_sizes is not None:
+        return config.hidden_sizes
+    sizes = {c: tuple(actor_spec(a)["hidden_sizes"]) for c, a in teachers.actors.items()}
+    if len(set(sizes.values())) > 1:
+        raise ConfigError(
+            f"DistillConfig.hidden_sizes=None: the teachers' hidden sizes differ ({sizes}); "
+            "set hidden_sizes"
+        )
+    return next(iter(sizes.values()))
+
+
+def _new_student(
+    teachers: Teachers, hidden: tuple[int, ...], obs: torch.Tensor, seed: int
+) -> GaussianActor:
+    """pi_s, seeded; input statistics of the replay memory; log std the teachers' mean.
+
+    The MSE fits the mean only; the std is what MAPPO fine-tuning starts from.
+    """
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        student = GaussianActor(teachers.env.team_obs_dim, 2, hidden, init_log_std=0.0)
+    student = student.to(teachers.device)
+    with torch.no_grad():
+        student.log_std.copy_(torch.stack([a.log_std for a in teachers.actors.values()]).mean(0))
+    student.obs_norm.update(obs)
+    return student
+
+
+def _epoch(
+    student: GaussianActor,
+    optimizer: torch.optim.Optimizer,
+    obs: torch.Tensor,
+    target: torch.Tensor,
+    batch_size: int,
+    order_rng: torch.Generator,
+) -> float:
+    """One pass over the pairs in random minibatches; the mean loss of the pass."""
+    n = obs.shape[0]
+    order = torch.randperm(n, generator=order_rng).to(obs.device)
+    total = 0.0
+    for start in range(0, n, batch_size):
+        idx = order[start : start + batch_size]
+        loss = distillation_loss(student(obs[idx]), target[idx])
+        if not torch.isfinite(loss):
+            raise TrainingError(f"non-finite distillation loss {loss.item()}: lower lr")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        total += loss.item() * idx.shape[0]
+    return total / n
+
+
+def _holdout_metrics(student: GaussianActor, holdout: dict[int, ReplayMemory]) -> dict[str, float]:
+    """Distillation loss on the held-out pairs: overall and per formation."""
+    losses = {}
+    with torch.no_grad():
+        for c, memory in holdout.items():
+            obs, action = memory.contents()
+            losses[c] = float(distillation_loss(student(obs), action))
+    sizes = {c: len(m) for c, m in holdout.items()}
+    overall = sum(losses[c] * sizes[c] for c in losses) / sum(sizes.values())
+    return {"holdout/mse": overall, **{f"holdout/mse_F{c}": v for c, v in losses.items()}}
+
+
+def _identity(artifact: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in artifact.items() if k != "path"}
+
+
+def _digest(*tensors: torch.Tensor) -> str:
+    digest = hashlib.sha256()
+    for t in tensors:
+        digest.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def load_student(
+    student_dir: str | Path, teacher_dirs: TeacherDirs | None = None, device: str = "cpu"
+) -> tuple[GaussianActor, dict[str, Any]]:
+    """(pi_s, its description) from a distillation run directory.
+
+    With ``teacher_dirs``, raise CheckpointError unless they are exactly the teachers it was
+    distilled from (same formations, same weights by sha256).
+    """
+    actor, meta = load_actor(student_dir, stage=STAGE, device=device)
+    obs_dim = FMAConfig.from_dict(meta["env"]).team_obs_dim
+    if actor_spec(actor)["obs_dim"] != obs_dim:
+        raise CheckpointError(
+            f"{Path(student_dir) / POLICY_META} contradicts itself: its env gives h'_i "
+            f"{obs_dim} floats, its network takes {actor_spec(actor)['obs_dim']}; distil again"
+        )
+    if teacher_dirs is not None:
+        given = load_teachers(teacher_dirs, device).ids
+        recorded = meta["teachers"]
+        if sorted(recorded) != sorted(str(c) for c in given):
+            raise CheckpointError(
+                f"{student_dir} was distilled from teachers of formations {sorted(recorded)}, "
+                f"given teachers of {sorted(given)}; pass the recorded ones"
+            )
+        for c, actual in given.items():
+            check_upstream(recorded[str(c)], actual, what=f"teacher F{c}")
+    return actor, meta
+
+
+def evaluate_student(
+    student_dir: str | Path, teacher_dirs: TeacherDirs, episodes: int = 600, seed: int = 12345
+) -> dict[int, dict[str, Any]]:
+    """Per formation c: pi_s against teacher c on the same ``episodes`` seeded episodes.
+
+    Returns ``{c: {"action_mse", "teacher", "student", "penalty_ratio", "meets_bar"}}``:
+    ``action_mse`` is the distillation loss of pi_s on the states teacher c visits while it plays
+    (held out: ``seed`` must differ from the training seeds); ``teacher`` and ``student`` are
+    :func:`teachers.summarise` of each playing fixed F_c with its mean action;
+    ``penalty_ratio`` = R_s / R_c (R <= 0, so the student's penalty as a multiple of the
+    teacher's; NaN if R_c = 0); ``meets_bar``: R_s >= R_c / 0.9, i.e. the student's penalty is at
+    most 1/0.9 of the teacher's ("R_s is >= 90 % of R_c").
+    """
+    student, meta = load_student(student_dir, teacher_dirs)
+    config = DistillConfig.from_dict(meta["config"])
+    if seed in (config.seed, config.seed + 1):
+        raise ConfigError(
+            f"seed={seed}: the student was trained on episodes of seeds {config.seed} and "
+            f"{config.seed + 1}; evaluate on another seed"
+        )
+    teachers = load_teachers(teacher_dirs)
+    results: dict[int, dict[str, Any]] = {}
+    for c, teacher in teachers.actors.items():
+        rule = fixed_rule(c)
+        policy, losses = _probe(actor_policy(teacher), student)
+        env = FMAEnv(teachers.env, num_envs=episodes, seed=seed)
+        teacher_summary = summarise(rollout(env, policy, rule, seed=seed))
+        student_summary = evaluate(teachers.env, actor_policy(student), rule, episodes, seed)
+        r_c, r_s = teacher_summary["R"], student_summary["R"]
+        results[c] = {
+            "action_mse": float(torch.stack(losses).mean()),
+            "teacher": teacher_summary,
+            "student": student_summary,
+            "penalty_ratio": r_s / r_c if r_c != 0 else float("nan"),
+            "meets_bar": r_s >= r_c / BAR,
+        }
+    return results
+
+
+def _probe(policy: Policy, student: GaussianActor) -> tuple[Policy, list[torch.Tensor]]:
+    """``policy``, also recording each step's distillation loss of ``student`` on its states."""
+    losses: list[torch.Tensor] = []
+
+    def probing(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
+        action = policy(env, pattern)
+        with torch.no_grad():
+            losses.append(distillation_loss(student(env.observe_team(pattern)[0]), action))
+        return action
+
+    return probing, losses

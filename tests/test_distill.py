@@ -1,0 +1,284 @@
+"""Policy distillation: the replay memory, the student's fit, refusals, resume, evaluation."""
+
+import collections
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+import iamappo.distill as distill
+from iamappo.artifacts import POLICY_FILE, POLICY_META, artifact_id, save_actor
+from iamappo.checkpoint import CheckpointError, latest_checkpoint
+from iamappo.configbase import ConfigError
+from iamappo.distill import (
+    DistillConfig,
+    ReplayMemory,
+    collect,
+    distillation_loss,
+    evaluate_student,
+    load_student,
+    load_teachers,
+    train_student,
+)
+from iamappo.env import FMAConfig, FMAEnv
+from iamappo.mappo import MAPPOConfig
+from iamappo.mappo.trainer import TrainingError
+from iamappo.networks import GaussianActor
+from iamappo.runlog import read_csv
+from iamappo.teachers import TeacherConfig, actor_policy, save_policy
+
+# short episodes, many of them (what the student generalises from is the variety of initial
+# states), and a pursuer that starts close, so that R < 0 within the episode
+ENV = FMAConfig(episode_length=5, adversary_init_distance=(0.5, 1.5))
+F8_ONLY = ENV.replace(
+    formations=(8,),
+    teams=((tuple(range(8)),),),
+    max_speeds=(0.5,),
+    division_intervals=((0.0, math.inf),),
+    template_radii=(1.0,),
+)
+TINY = DistillConfig(
+    episodes_per_teacher=32,
+    holdout_episodes=8,
+    num_envs=32,
+    capacity=10_000,
+    epochs=6,
+    batch_size=128,
+    lr=1e-2,
+    checkpoint_every=1,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny networks: on a shared 2-core machine, extra threads only add contention."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_teacher(out: Path, formation: int, env: FMAConfig = ENV, seed: int = 0) -> Path:
+    """A teacher artifact: a random MLP whose mean actions span most of [-1, 1]."""
+    torch.manual_seed(seed)
+    actor = GaussianActor(env.team_obs_dim, 2, (16,), init_log_std=-0.5)
+    with torch.no_grad():
+        actor.mean.net[-1].weight.mul_(40)
+    config = TeacherConfig(formation=formation, env=env, mappo=MAPPOConfig(hidden_sizes=(16,)))
+    out.mkdir(parents=True)
+    save_policy(out, actor, {"stage": "teacher", **config.to_dict()})
+    return out
+
+
+@pytest.fixture
+def teachers(tmp_path: Path) -> dict[int, Path]:
+    return {c: make_teacher(tmp_path / f"teacher{c}", c, seed=c) for c in (8, 4)}
+
+
+# ---- config ----
+def test_config_errors_name_the_field() -> None:
+    for field, value in [("capacity", 0), ("lr", 0.0), ("batch_size", 0), ("hidden_sizes", [])]:
+        with pytest.raises(ConfigError, match=rf"DistillConfig\.{field}="):
+            DistillConfig(**{field: value})
+    with pytest.raises(ConfigError, match="unknown DistillConfig field"):
+        DistillConfig.from_dict({"epoch": 3})
+    config = DistillConfig(hidden_sizes=[32, 32])
+    assert config.hidden_sizes == (32, 32)
+    assert DistillConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+
+
+# ---- replay memory ----
+def test_replay_memory_keeps_exactly_the_last_lambda_pairs() -> None:
+    gen = torch.Generator().manual_seed(0)
+    memory = ReplayMemory(capacity=37, obs_dim=3, act_dim=2)
+    oracle: collections.deque = collections.deque(maxlen=37)
+    counter = 0
+    for m in [1, 5, 20, 0, 13, 37, 2, 50, 36, 1, 80, 3]:  # fills, wraps, and overflows at once
+        obs = torch.arange(counter, counter + m, dtype=torch.float32)[:, None].expand(m, 3)
+        action = torch.randn(m, 2, generator=gen)
+        memory.add(obs, action)
+        oracle.extend(zip(obs, action, strict=True))
+        counter += m
+        got_obs, got_action = memory.contents()
+        assert len(memory) == len(oracle) == got_obs.shape[0]
+        assert torch.equal(got_obs, torch.stack([o for o, _ in oracle]))
+        assert torch.equal(got_action, torch.stack([a for _, a in oracle]))
+    assert memory.obs.shape[0] == 37  # never more storage than Lambda
+
+
+def test_collect_stores_each_teachers_mean_action_on_its_own_observations(
+    teachers: dict[int, Path],
+) -> None:
+    loaded = load_teachers(list(teachers.values()))
+    assert list(loaded.actors) == [8, 4]  # env.formations order, whatever order given
+    memories = collect(loaded, episodes=6, capacity=10_000, num_envs=4, seed=3)
+    for c, memory in memories.items():
+        assert len(memory) == 6 * ENV.episode_length * ENV.num_agents  # 2 batches, last cut to 2
+        obs, action = memory.contents()
+        with torch.no_grad():
+            assert torch.equal(action, loaded.actors[c](obs))
+        # the first pairs: teacher c's h'_i on the seeded initial state, its slots laid out for c
+        env = FMAEnv(ENV, num_envs=4, seed=3)
+        first = env.observe_team(torch.full_like(env.state.pattern, c))[0].flatten(0, 1)
+        assert torch.equal(obs[: first.shape[0]], first)
+    # F4's h'_i has 3 teammates and zeros in the other 4 slots (the padding to max(C) - 1)
+    assert bool((memories[4].contents()[0][:, 6 + 4 * 3 :] == 0).all())
+    assert capped_is_newest(loaded)
+
+
+def capped_is_newest(loaded: distill.Teachers) -> bool:
+    full = collect(loaded, episodes=3, capacity=10_000, num_envs=4, seed=1)[8].contents()[0]
+    capped = collect(loaded, episodes=3, capacity=100, num_envs=4, seed=1)[8].contents()[0]
+    return torch.equal(capped, full[-100:])
+
+
+# ---- the student ----
+def test_the_student_reproduces_a_teacher_it_can_represent(tmp_path: Path) -> None:
+    teacher_dir = make_teacher(tmp_path / "teacher8", 8, env=F8_ONLY)
+    config = TINY.replace(
+        episodes_per_teacher=128, num_envs=128, epochs=30, batch_size=256, hidden_sizes=[64]
+    )
+    out = train_student(config, {8: teacher_dir}, tmp_path / "student", progress=False)
+    rows = read_csv(out / "metrics.csv")
+    assert rows["step"] == [float(i) for i in range(1, 31)]
+    assert rows["loss/distill"][-1] < 0.05 * rows["loss/distill"][0]  # the loss decreases
+    student, meta = load_student(out, {8: teacher_dir})
+    teacher = load_teachers({8: teacher_dir}).actors[8]
+    # held-out states: teacher play from another seed than the training episodes
+    obs, action = collect(load_teachers([teacher_dir]), 64, 10_000, 64, seed=99)[8].contents()
+    with torch.no_grad():
+        mse = float(distillation_loss(student(obs), action))
+        assert mse < 0.03 * float(action.var())  # 97 % of the teacher's variation explained
+        assert meta["holdout_mse"]["holdout/mse"] < 0.03 * float(action.var())
+        # it plugs into the policy interface as the teachers do
+        env = FMAEnv(F8_ONLY, num_envs=2, seed=5)
+        pattern = torch.full_like(env.state.pattern, 8)
+        close = actor_policy(student)(env, pattern) - actor_policy(teacher)(env, pattern)
+        assert float(close.abs().max()) < 0.2
+
+
+def test_two_teachers_distil_into_one_student(teachers: dict[int, Path], tmp_path: Path) -> None:
+    out = train_student(TINY.replace(epochs=20), teachers, tmp_path / "student", progress=False)
+    rows = read_csv(out / "metrics.csv")
+    assert rows["loss/distill"][-1] < 0.2 * rows["loss/distill"][0]
+    for column in ("holdout/mse", "holdout/mse_F8", "holdout/mse_F4"):  # it generalises
+        assert rows[column][-1] < 0.75 * rows[column][0], column
+    student, meta = load_student(out, teachers)
+    assert meta["teachers"] == {str(c): artifact_id(d) for c, d in teachers.items()}
+    assert student.log_std.shape == (2,)
+    assert (tmp_path / "student" / "tensorboard").is_dir()
+
+
+def test_the_target_is_the_clipped_teacher_action() -> None:
+    student = torch.tensor([[1.0, -0.5], [0.2, 0.0]])
+    teacher = torch.tensor([[3.0, -0.5], [0.2, -7.0]])
+    assert float(distillation_loss(student, teacher)) == pytest.approx(1.0 / 4)
+
+
+# ---- refusals ----
+def test_teachers_that_do_not_make_one_set_are_refused(
+    teachers: dict[int, Path], tmp_path: Path
+) -> None:
+    with pytest.raises(CheckpointError, match=r"no teacher for formation\(s\) \[4\]"):
+        load_teachers({8: teachers[8]})
+    with pytest.raises(CheckpointError, match="two teachers of F8"):
+        load_teachers([teachers[8], make_teacher(tmp_path / "another8", 8), teachers[4]])
+    with pytest.raises(CheckpointError, match="is a teacher of F8, given as the teacher of F4"):
+        load_teachers({4: teachers[8], 8: teachers[4]})
+    other_env = make_teacher(tmp_path / "t4_long", 4, env=ENV.replace(episode_length=20))
+    with pytest.raises(CheckpointError, match=r"different env configs.*\['episode_length'\]"):
+        load_teachers({8: teachers[8], 4: other_env})
+    student = train_student(TINY.replace(epochs=1), teachers, tmp_path / "s", progress=False)
+    with pytest.raises(CheckpointError, match="holds a 'student' artifact, not a teacher"):
+        load_teachers({8: teachers[8], 4: student})
+
+
+def test_a_student_refuses_teachers_it_was_not_distilled_from(
+    teachers: dict[int, Path], tmp_path: Path
+) -> None:
+    out = train_student(TINY.replace(epochs=1), teachers, tmp_path / "student", progress=False)
+    load_student(out)  # without teachers: nothing to compare
+    impostor = make_teacher(tmp_path / "impostor4", 4, seed=123)
+    with pytest.raises(CheckpointError, match=r"teacher F4 given .* is not the one recorded"):
+        load_student(out, {8: teachers[8], 4: impostor})
+    with pytest.raises(CheckpointError, match="not a student"):
+        load_student(teachers[8])
+
+
+def test_an_existing_run_is_not_overwritten_without_resume(
+    teachers: dict[int, Path], tmp_path: Path
+) -> None:
+    out = train_student(TINY.replace(epochs=2), teachers, tmp_path / "student", progress=False)
+    weights = (out / POLICY_FILE).read_bytes()
+    with pytest.raises(TrainingError, match="already holds a run"):
+        train_student(TINY.replace(epochs=2), teachers, out, progress=False)
+    train_student(TINY.replace(epochs=2), teachers, out, resume=True, progress=False)
+    assert (out / POLICY_FILE).read_bytes() == weights  # nothing left to do: the same artifact
+    with pytest.raises(CheckpointError, match=r"config\.lr"):
+        train_student(TINY.replace(epochs=2, lr=1e-3), teachers, out, resume=True, progress=False)
+
+
+def test_resume_after_an_interruption_equals_an_uninterrupted_run(
+    teachers: dict[int, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    config = TINY.replace(epochs=7, checkpoint_every=2)
+    whole = train_student(config, teachers, tmp_path / "whole", progress=False)
+
+    epoch = distill._epoch
+    calls = {"n": 0}
+
+    def die_in_the_sixth_epoch(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt  # killed after epoch 5, logged but not checkpointed
+        return epoch(*args, **kwargs)
+
+    monkeypatch.setattr(distill, "_epoch", die_in_the_sixth_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        train_student(config, teachers, tmp_path / "killed", progress=False)
+    assert latest_checkpoint(tmp_path / "killed").name == "step_000000000004"
+    assert read_csv(tmp_path / "killed" / "metrics.csv")["step"] == [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert not (tmp_path / "killed" / POLICY_FILE).exists()
+    monkeypatch.setattr(distill, "_epoch", epoch)
+    killed = train_student(config, teachers, tmp_path / "killed", resume=True, progress=False)
+
+    assert (killed / POLICY_FILE).read_bytes() == (whole / POLICY_FILE).read_bytes()
+    assert (killed / POLICY_META).read_text() == (whole / POLICY_META).read_text()
+    rows_whole, rows_killed = read_csv(whole / "metrics.csv"), read_csv(killed / "metrics.csv")
+    assert rows_whole == rows_killed and len(rows_whole["step"]) == config.epochs
+
+
+# ---- evaluation ----
+def test_a_student_equal_to_its_teacher_meets_the_bar_exactly(tmp_path: Path) -> None:
+    teacher_dir = make_teacher(tmp_path / "teacher8", 8, env=F8_ONLY)
+    teacher = load_teachers([teacher_dir])
+    copy = save_actor(
+        tmp_path / "copy",
+        teacher.actors[8],
+        {
+            "stage": "student",
+            "env": F8_ONLY.to_dict(),
+            "config": TINY.to_dict(),
+            "teachers": {"8": artifact_id(teacher_dir)},
+        },
+    )
+    (result,) = evaluate_student(copy, [teacher_dir], episodes=6, seed=7).values()
+    assert result["action_mse"] == 0.0
+    assert result["student"] == result["teacher"]
+    assert result["penalty_ratio"] == 1.0 and result["meets_bar"]
+    with pytest.raises(ConfigError, match="trained on episodes of seeds 0 and 1"):
+        evaluate_student(copy, [teacher_dir], episodes=6, seed=TINY.seed)
+
+
+def test_evaluation_reports_every_formation(teachers: dict[int, Path], tmp_path: Path) -> None:
+    out = train_student(TINY, teachers, tmp_path / "student", progress=False)
+    results = evaluate_student(out, teachers, episodes=4, seed=7)
+    assert list(results) == [8, 4]
+    for result in results.values():
+        assert result["student"]["episodes"] == result["teacher"]["episodes"] == 4
+        r_s, r_c = result["student"]["R"], result["teacher"]["R"]
+        assert result["penalty_ratio"] == pytest.approx(r_s / r_c)
+        assert result["meets_bar"] == (r_s >= r_c / 0.9)
+        assert 0.0 < result["action_mse"] < 1.0
