@@ -1,18 +1,89 @@
-"""Division rules on hand-built states."""
+"""Division rules on hand-built states: central, leader-follower, random, fixed, learned."""
 
 import dataclasses
+import math
 
+import pytest
 import torch
 
-from iamappo.division import central_confidence, fixed_rule, make_rule, random_rule
+from iamappo import comm
+from iamappo.division import (
+    DivisionPolicy,
+    FunctionRule,
+    LeaderFollowerRule,
+    LearnedRule,
+    aggregate_confidence,
+    central_confidence,
+    central_rule,
+    division_feature_dim,
+    division_features,
+    fixed_rule,
+    make_rule,
+    pattern_from_confidence,
+    random_rule,
+)
 from iamappo.env import FMAConfig, FMAEnv
+from iamappo.env.core import observe
 from iamappo.geometry import regular_polygon
+from iamappo.rollout import heuristic_policy, rollout
 
 
-def place(env: FMAEnv, p: torch.Tensor, p_e: torch.Tensor, pattern: torch.Tensor) -> None:
-    env.state = dataclasses.replace(env.state, p=p, p_e=p_e, pattern=pattern)
+def place(
+    env: FMAEnv, p: torch.Tensor, p_e: torch.Tensor, pattern: torch.Tensor, t: int = 0
+) -> None:
+    """Put ``env`` in a hand-built state (zero velocities) and observe it."""
+    b = p.shape[0]
+    env.state = dataclasses.replace(
+        env.state,
+        p=p,
+        v=torch.zeros_like(p),
+        p_e=p_e,
+        pattern=pattern,
+        t=torch.full((b,), t, dtype=torch.long),
+    )
+    env.obs = observe(env.config, env.tables, env.state)
 
 
+class FixedConfidence(DivisionPolicy):
+    """pi_f stand-in that outputs a given confidence matrix ``[N, K]`` for every env."""
+
+    def __init__(self, z: torch.Tensor) -> None:
+        super().__init__(division_feature_dim(z.shape[0]), z.shape[1], (4,))
+        self.z = z
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.z.expand(*h.shape[:-1], self.z.shape[-1])
+
+
+# agents 0-2 within 1 m of each other, 3 alone, 4-7 on a 1.5 m line far from both
+CLUSTERS = torch.tensor(
+    [
+        [0.0, 0.0],
+        [0.5, 0.0],
+        [1.0, 0.0],
+        [10.0, 0.0],
+        [-5.0, 0.0],
+        [-5.0, 0.5],
+        [-5.0, 1.0],
+        [-5.0, 1.5],
+    ]
+)
+# votes (F8, F4); agent 3 ties
+VOTES = torch.tensor(
+    [
+        [0.0, 1.0],
+        [0.6, 0.4],
+        [0.6, 0.4],
+        [0.5, 0.5],
+        [0.9, 0.1],
+        [0.9, 0.1],
+        [0.2, 0.8],
+        [0.2, 0.8],
+    ]
+)
+
+
+# ---- the central rule ----
 def test_central_rule_on_a_united_swarm() -> None:
     env = FMAEnv(num_envs=3)
     octagon = regular_polygon(8, 1.0)
@@ -32,7 +103,7 @@ def test_central_rule_uses_each_agents_current_group_centre() -> None:
     # group {0..3} centred 2 m from the adversary, group {4..7} 3.5 m from it
     p = torch.cat([square + torch.tensor([2.0, 0.0]), square + torch.tensor([-3.5, 0.0])])
     place(env, p[None], torch.zeros(1, 2), torch.full((1, 8), 4))
-    assert make_rule("central")(env).tolist() == [[4, 4, 4, 4, 8, 8, 8, 8]]
+    assert make_rule("ce")(env).tolist() == [[4, 4, 4, 4, 8, 8, 8, 8]]
 
 
 def test_random_and_fixed_rules() -> None:
@@ -45,9 +116,201 @@ def test_random_and_fixed_rules() -> None:
 
 def test_fixed_rule_of_an_unknown_formation_fails_naming_the_formations() -> None:
     env = FMAEnv(FMAConfig(), num_envs=1)
-    try:
+    with pytest.raises(ValueError, match=r"formations=\(8, 4\)"):
         fixed_rule(2)(env)
-    except ValueError as err:
-        assert "formations=(8, 4)" in str(err)
-    else:
-        raise AssertionError("expected a ValueError")
+
+
+# ---- confidence communication, aggregation, argmax, reshape ----
+def test_aggregation_sums_own_and_neighbours_confidence() -> None:
+    z = torch.tensor([[[0.9, 0.1], [0.2, 0.7], [0.4, 0.5]]] * 2)  # [B=2, N=3, K=2]
+    neighbours = torch.tensor(
+        [
+            [[False, True, False], [True, False, False], [False, False, False]],  # 0-1, 2 alone
+            [[True, True, True], [True, True, True], [True, True, True]],  # all, diagonal set
+        ]
+    )
+    phi = aggregate_confidence(z, neighbours)
+    # env 0: phi_0 = phi_1 = z_0 + z_1, phi_2 = z_2; env 1: every phi_i = z_0 + z_1 + z_2 once
+    want = torch.tensor(
+        [[[1.1, 0.8], [1.1, 0.8], [0.4, 0.5]], [[1.5, 1.3], [1.5, 1.3], [1.5, 1.3]]]
+    )
+    torch.testing.assert_close(phi, want)
+
+
+def test_argmax_picks_the_largest_confidence_and_the_first_on_a_tie() -> None:
+    tables = FMAEnv(num_envs=1).tables  # formations (8, 4)
+    phi = torch.tensor([[[0.2, 0.9], [0.9, 0.2], [0.5, 0.5]]])
+    assert pattern_from_confidence(tables, phi).tolist() == [[4, 8, 8]]
+
+
+def test_learned_rule_aggregates_over_real_neighbour_sets_and_reshapes() -> None:
+    env = FMAEnv(num_envs=1)
+    place(env, CLUSTERS[None], torch.tensor([[5.0, 5.0]]), torch.full((1, 8), 8))
+    rule = LearnedRule(FixedConfidence(VOTES))
+    # {0,1,2}: phi = (1.2, 1.8) -> F4 though 1 and 2 vote F8 alone; 3 alone ties -> F8;
+    # {4..7}: phi = (2.2, 1.8) -> F8 though 6 and 7 vote F4 alone
+    pattern = rule(env)
+    assert pattern.tolist() == [[4, 4, 4, 8, 8, 8, 8, 8]]
+    # observation reshape under c#: agent 0's teammates are 1, 2, 3; 3 is beyond delta_com
+    team, mask = env.observe_team(pattern)
+    assert mask[0, 0].tolist() == [True, True, False] + [False] * 4
+    want = torch.cat([torch.tensor([0.0, 0.0, 0.0, 0.0, 5.0, 5.0]), torch.zeros(28)])
+    want[6:10] = torch.tensor([0.5, 0.0, 0.0, 0.0])  # (p_1, v_1)
+    want[10:14] = torch.tensor([1.0, 0.0, 0.0, 0.0])  # (p_2, v_2); slot of 3 stays zero
+    torch.testing.assert_close(team[0, 0], want)
+    # agent 4 in F8: teammates 0, 1, 2, 3, 5, 6, 7; only 5, 6, 7 are in range
+    assert mask[0, 4].tolist() == [False] * 4 + [True] * 3
+    assert mask[0, 3].tolist() == [False] * 7  # agent 3 hears nobody
+
+
+def test_division_features_are_o_i_and_its_mask() -> None:
+    env = FMAEnv(num_envs=1)
+    place(env, CLUSTERS[None], torch.tensor([[5.0, 5.0]]), torch.full((1, 8), 8))
+    h = division_features(env.obs)
+    assert h.shape == (1, 8, division_feature_dim(8)) == (1, 8, 41)
+    torch.testing.assert_close(h[..., :34], env.obs.local)
+    # agent 0 hears 1 and 2 (slots 0 and 1 of the 7 others)
+    assert h[0, 0, 34:].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+
+def test_learned_rule_refuses_non_finite_or_misshapen_input() -> None:
+    env = FMAEnv(num_envs=1)
+    p = CLUSTERS.clone()
+    p[2, 0] = math.nan
+    place(env, p[None], torch.tensor([[5.0, 5.0]]), torch.full((1, 8), 8))
+    with pytest.raises(ValueError, match=r"env\.obs\.local .*NaN or inf"):
+        LearnedRule(FixedConfidence(VOTES))(env)
+    four = FMAConfig(
+        num_agents=4,
+        formations=(4,),
+        max_speeds=(0.5,),
+        division_intervals=((0.0, math.inf),),
+        template_radii=(0.7,),
+        teams=(((0, 1, 2, 3),),),
+        initial_formation=4,
+    )
+    small = FMAEnv(four, num_envs=1)
+    with pytest.raises(ValueError, match=r"41 features but env\.obs\.local gives 21"):
+        LearnedRule(DivisionPolicy(41, 2, (8,)))(small)
+
+
+# ---- the leader-follower rule ----
+def test_leader_follower_equals_central_when_the_leader_hears_everyone() -> None:
+    # delta_com = 100 m: every follower is always in range of the leader; splits happen
+    config = FMAConfig(comm_range=100.0, episode_length=60, adversary_init_distance=(2.0, 4.0))
+    env = FMAEnv(config, num_envs=8, seed=3)
+    leader = LeaderFollowerRule()
+    seen = []
+
+    def both(env: FMAEnv) -> torch.Tensor:
+        pattern = central_rule(env)
+        assert torch.equal(leader(env), pattern)
+        seen.append(pattern)
+        return pattern
+
+    rollout(env, heuristic_policy, both, seed=3)
+    patterns = torch.stack(seen)
+    assert bool((patterns == 4).any()) and bool((patterns == 8).any())  # both were exercised
+
+
+def test_leader_follower_equals_central_on_a_compact_swarm() -> None:
+    env = FMAEnv(num_envs=2)
+    octagon = regular_polygon(8, 0.5)  # everyone within 1 m of the leader
+    p_e = torch.tensor([[2.0, 0.0], [3.5, 0.0]])
+    place(env, octagon.expand(2, 8, 2), p_e, torch.full((2, 8), 8), t=5)
+    assert LeaderFollowerRule()(env).tolist() == central_rule(env).tolist() == [[4] * 8, [8] * 8]
+
+
+def test_leader_follower_uses_last_heard_positions_and_unreached_followers_keep_pattern() -> None:
+    env = FMAEnv(num_envs=1)
+    rule = LeaderFollowerRule()
+    octagon = regular_polygon(8, 0.5)
+    p_e = torch.tensor([[3.0, 0.0]])
+    # t = 0: the leader learns every position; the swarm centre is 3 m from the pursuer -> F8
+    place(env, octagon[None], p_e, torch.full((1, 8), 8), t=0)
+    assert rule(env).tolist() == central_rule(env).tolist() == [[8] * 8]
+    # t = 1: agents 4..7 jump to (4.0-4.2, 0-0.2), beyond 2 m of the leader at (0.5, 0)
+    moved = octagon.clone()
+    moved[4:] = torch.tensor([[4.0, 0.0], [4.0, 0.2], [4.2, 0.0], [4.2, 0.2]])
+    place(env, moved[None], p_e, torch.full((1, 8), 8), t=1)
+    assert env.obs.neighbours[0, 0].tolist() == [False] * 1 + [True] * 3 + [False] * 4
+    # true centre: x = (sum of octagon x_0..3 + 16.4) / 8, 0.91 m from p_e -> central says F4
+    true_centre = moved.mean(0)
+    assert float(torch.linalg.vector_norm(true_centre - p_e[0])) == pytest.approx(0.910, abs=1e-3)
+    assert central_rule(env).tolist() == [[4] * 8]
+    # the leader still places 4..7 on the octagon: centre (0, 0), 3 m away -> F8 for 0..3;
+    # 4..7 hear no instruction and keep F8
+    assert rule(env).tolist() == [[8] * 8]
+    # t = 2: agent 4 comes back within range of the leader and is heard again
+    moved[4] = torch.tensor([1.5, 0.0])
+    place(env, moved[None], p_e, torch.full((1, 8), 8), t=2)
+    assert env.obs.neighbours[0, 0, 4]
+    centre = torch.cat([moved[:5], octagon[5:]]).mean(0)  # 5..7 as last heard
+    assert float(torch.linalg.vector_norm(centre - p_e[0])) < 2.8
+    assert rule(env).tolist() == [[4] * 5 + [8] * 3]
+    # a fresh episode (t = 0) refreshes every position, but 5..7 still hear no instruction
+    moved[5:] = torch.tensor([[6.0, 0.0], [6.0, 0.2], [6.2, 0.0]])
+    place(env, moved[None], p_e, torch.full((1, 8), 8), t=0)
+    assert rule(env).tolist() == [[4] * 5 + [8] * 3]
+    assert torch.equal(rule.known_p, moved[None])
+
+
+# ---- bits per step ----
+def test_bits_per_step_of_every_rule() -> None:
+    env = FMAEnv(num_envs=2)
+    p = torch.stack([CLUSTERS, regular_polygon(8, 0.5)])
+    place(env, p, torch.tensor([[5.0, 5.0], [5.0, 5.0]]), torch.full((2, 8), 8))
+
+    def bits(rule) -> tuple[list[float], list[float]]:
+        cost = rule.cost(env)
+        assert cost.up.dtype == cost.down.dtype == torch.float64
+        return cost.up.tolist(), cost.down.tolist()
+
+    # centralised: 8 positions of 64 bits + the adversary's 64 up, 8 one-bit instructions down
+    assert bits(central_rule) == ([576.0] * 2, [8.0] * 2)
+    assert bits(random_rule) == ([576.0] * 2, [8.0] * 2)  # the paper books RAN as CE
+    # leader-follower: 7 positions up, 7 instructions down
+    assert bits(LeaderFollowerRule()) == ([448.0] * 2, [7.0] * 2)
+    small = comm.MessageSizes(position=32, instruction=2)
+    assert bits(LeaderFollowerRule(sizes=small)) == ([224.0] * 2, [14.0] * 2)
+    assert bits(fixed_rule(8)) == ([0.0] * 2, [0.0] * 2)
+    # decentralised: env 0 has |xi| = 2, 2, 2, 0, 3, 3, 3, 3 (18 broadcasts); env 1 is a 1 m
+    # octagon where everyone hears the 7 others (56); each broadcast is 3 + 1 bits
+    assert env.obs.neighbours.sum(-1).tolist() == [[2, 2, 2, 0, 3, 3, 3, 3], [7] * 8]
+    learned = LearnedRule(FixedConfidence(VOTES))
+    assert bits(learned) == ([0.0] * 2, [72.0, 224.0])
+    up, down = bits(FunctionRule(central_rule))
+    assert all(math.isnan(x) for x in up + down)  # a bare callable does not say what it sent
+
+
+def test_rollout_records_the_bits_of_each_decision() -> None:
+    config = FMAConfig(episode_length=12)
+    env = FMAEnv(config, num_envs=3)
+    ce = rollout(env, heuristic_policy, central_rule, seed=1)
+    assert ce.bits.shape == (12, 3, 2)
+    assert ce.communication.up.tolist() == [12 * 576.0] * 3
+    assert ce.communication.down.tolist() == [12 * 8.0] * 3
+    torch.manual_seed(0)
+    il = rollout(env, heuristic_policy, LearnedRule(DivisionPolicy(41, 2, (8,))), seed=1)
+    # the decision of step t hears the neighbour sets left by step t - 1 (at t = 0: the reset's)
+    env.reset(1)
+    first = env.obs.neighbours.sum((-1, -2))
+    counts = torch.cat([first[None], il.neighbour_count[:-1].sum(-1)])
+    torch.testing.assert_close(il.bits[..., 1], 4.0 * counts.double())
+    assert float(il.bits[..., 0].abs().sum()) == 0.0
+    torch.testing.assert_close(il.communication.down, 4.0 * counts.double().sum(0))
+
+
+# ---- by name ----
+def test_make_rule_names() -> None:
+    assert make_rule("ce") is make_rule("central") is central_rule
+    assert make_rule("ran") is make_rule("Random") is random_rule
+    lf = make_rule("lf")
+    assert isinstance(lf, LeaderFollowerRule) and lf is not make_rule("leader")
+    assert isinstance(make_rule(DivisionPolicy(41, 2, (8,))), LearnedRule)
+    assert isinstance(make_rule(lambda env: env.state.pattern), FunctionRule)
+    assert make_rule(lf) is lf
+    env = FMAEnv(num_envs=1)
+    assert make_rule("4")(env).tolist() == [[4] * 8]
+    with pytest.raises(ValueError, match="'ce', 'central', 'lf', 'leader', 'ran', 'random'"):
+        make_rule("centre")

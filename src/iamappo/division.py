@@ -1,25 +1,66 @@
 """Division control: the rules that give each agent its formation pattern c# every step.
 
-A division rule is a callable ``rule(env) -> pattern [B, N]`` over an :class:`FMAEnv`'s current
-state. This module holds the rules that need no learning: the paper's central rule pi_f*, a fixed
-pattern, and random division (RAN).
+A division rule is a :class:`DivisionRule`: ``rule(env) -> pattern [B, N]`` over an
+:class:`FMAEnv`'s current state, and ``rule.cost(env) -> comm.Bits`` with the up- and down-link
+bits ``[B]`` that the decision of this step costs (paper section II-B). The rules:
+
+- :data:`central_rule`, pi_f* (CE): a controller that knows every position;
+- :class:`LeaderFollowerRule`, pi_f*' (LF): agent 0 runs the central rule on what it hears;
+- :data:`random_rule` (RAN) and :func:`fixed_rule`;
+- :class:`LearnedRule`, pi_f (IL/IA): each agent's :class:`DivisionPolicy` gives a confidence
+  z_i, broadcast to its neighbours, aggregated (:func:`aggregate_confidence`) and argmaxed.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import abc
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import torch
+from torch import nn
 
-from iamappo.env.core import FMAState, Tables
+from iamappo import comm
+from iamappo.env.core import FMAState, Observation, Tables
+from iamappo.networks import MLP, RunningMeanStd
 
 if TYPE_CHECKING:
     from iamappo.env.fma import FMAEnv
 
-DivisionRule = Callable[["FMAEnv"], torch.Tensor]
+
+PAPER_SIZES = comm.MessageSizes()
+"""[Omega_pi, Omega_pe, Omega_z, Omega_s] = [64, 64, 1, 3] bits, the paper's message sizes."""
 
 
+class DivisionRule(abc.ABC):
+    """Who decides c#: ``rule(env) -> pattern [B, N]`` (long, formation sizes) for this step.
+
+    ``cost(env)`` gives the bits ``[B]`` (float64) that this step's decision communicates, with
+    the message sizes ``sizes``; call it on the same env state as the decision.
+    """
+
+    def __init__(self, sizes: comm.MessageSizes = PAPER_SIZES) -> None:
+        self.sizes = sizes
+
+    @abc.abstractmethod
+    def __call__(self, env: FMAEnv) -> torch.Tensor: ...
+
+    @abc.abstractmethod
+    def cost(self, env: FMAEnv) -> comm.Bits: ...
+
+
+def _per_env(env: FMAEnv, bits: comm.Bits) -> comm.Bits:
+    """A constant per-step cost as ``[B]`` float64 tensors."""
+
+    def full(x: float) -> torch.Tensor:
+        return torch.full((env.num_envs,), float(x), dtype=torch.float64, device=env.device)
+
+    return comm.Bits(up=full(bits.up), down=full(bits.down))
+
+
+# ---- the central rule pi_f* ----
 def central_confidence(tables: Tables, state: FMAState) -> torch.Tensor:
     """One-hot instruction z_i ``[B, N, K]`` of the central rule, eq. (central control).
 
@@ -38,43 +79,235 @@ def pattern_from_confidence(tables: Tables, confidence: torch.Tensor) -> torch.T
     return tables.formations[confidence.argmax(dim=-1)]
 
 
-def central_rule(env: FMAEnv) -> torch.Tensor:
-    """pi_f*: the central rule on the true state."""
-    return pattern_from_confidence(env.tables, central_confidence(env.tables, env.state))
+class CentralRule(DivisionRule):
+    """pi_f* (CE-MAPPO): a central controller applies eq. (central control) to the true state.
+
+    Cost per step: up N*Omega_pi + Omega_pe (every position and the adversary's), down N*Omega_z.
+    """
+
+    def __call__(self, env: FMAEnv) -> torch.Tensor:
+        return pattern_from_confidence(env.tables, central_confidence(env.tables, env.state))
+
+    def cost(self, env: FMAEnv) -> comm.Bits:
+        return _per_env(env, comm.centralized(env.config.num_agents, self.sizes))
+
+
+central_rule = CentralRule()
+"""pi_f*: the central rule on the true state."""
+
+
+# ---- the leader-follower rule pi_f*' ----
+class LeaderFollowerRule(DivisionRule):
+    """pi_f*' (LF-MAPPO): agent ``leader`` runs the central rule and instructs its followers.
+
+    What the leader knows, per env:
+      - the adversary's position p_e: sensed by itself (every o_i holds p_e), exact;
+      - its own position, exact; a follower's position: the last one it heard. A follower is
+        heard in a step iff it is within delta_com of the leader (``env.obs.neighbours``), no
+        relaying; in an env whose step counter is 0 (a fresh episode, and on the rule's first
+        call for an env) the leader knows every position (the swarm reports once at deployment);
+      - every agent's current pattern: links are symmetric, so the leader knows which followers
+        received its last instructions and which kept their pattern, i.e. ``state.pattern``.
+    The leader computes z_i of eq. (central control) for every agent from these positions;
+    a follower beyond delta_com receives no instruction and keeps its previous pattern.
+    With every follower in range it equals :data:`central_rule` exactly.
+
+    The rule keeps the last-heard positions between calls: use one rule object per env.
+    Cost per step (paper): up (N-1)*Omega_pi, down (N-1)*Omega_z, booked whether or not a
+    message arrives.
+    """
+
+    def __init__(self, leader: int = 0, sizes: comm.MessageSizes = PAPER_SIZES) -> None:
+        if isinstance(leader, bool) or not isinstance(leader, int) or leader < 0:
+            raise ValueError(f"leader={leader!r}: must be an agent index >= 0")
+        super().__init__(sizes)
+        self.leader = leader
+        self.known_p: torch.Tensor | None = None  # [B, N, 2] positions as the leader last heard
+
+    def __call__(self, env: FMAEnv) -> torch.Tensor:
+        state, n = env.state, env.config.num_agents
+        if self.leader >= n:
+            raise ValueError(f"leader={self.leader}: must be an agent index < N={n}")
+        heard = env.obs.neighbours[:, self.leader].clone()  # [B, N] within delta_com of leader
+        heard[:, self.leader] = True
+        if self.known_p is None or self.known_p.shape != state.p.shape:
+            self.known_p = state.p.clone()
+        fresh = (state.t == 0).view(-1, 1)
+        self.known_p = torch.where((heard | fresh).unsqueeze(-1), state.p, self.known_p)
+        believed = dataclasses.replace(state, p=self.known_p)
+        instruction = pattern_from_confidence(env.tables, central_confidence(env.tables, believed))
+        return torch.where(heard, instruction, state.pattern)
+
+    def cost(self, env: FMAEnv) -> comm.Bits:
+        return _per_env(env, comm.leader_follower(env.config.num_agents, self.sizes))
+
+
+# ---- rules without learning ----
+class FixedRule(DivisionRule):
+    """Every agent holds formation ``size`` every step; nothing is communicated."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.size = size
+
+    def __call__(self, env: FMAEnv) -> torch.Tensor:
+        env.config.formation_index(self.size)  # raises a ConfigError naming C if not in it
+        return torch.full_like(env.state.pattern, self.size)
+
+    def cost(self, env: FMAEnv) -> comm.Bits:
+        return _per_env(env, comm.Bits(0.0, 0.0))
 
 
 def fixed_rule(size: int) -> DivisionRule:
     """Every agent holds formation ``size`` every step."""
-
-    def rule(env: FMAEnv) -> torch.Tensor:
-        env.config.formation_index(size)  # raises a ConfigError naming C if size is not in it
-        return torch.full_like(env.state.pattern, size)
-
-    return rule
+    return FixedRule(size)
 
 
-def random_rule(env: FMAEnv) -> torch.Tensor:
-    """RAN: each agent draws its pattern uniformly from C every step (env's generator)."""
-    k = torch.randint(
-        env.config.num_formations,
-        env.state.pattern.shape,
-        generator=env.generator,
-        device=env.device,
-    )
-    return env.tables.formations[k]
+class RandomRule(DivisionRule):
+    """RAN: each agent draws its pattern uniformly from C every step (env's generator).
+
+    Cost: the paper books RAN-MAPPO with CE-MAPPO's cost (Table III row "CE/RAN-MAPPO"): the
+    instructions come from the central controller, which still gathers every position.
+    """
+
+    def __call__(self, env: FMAEnv) -> torch.Tensor:
+        k = torch.randint(
+            env.config.num_formations,
+            env.state.pattern.shape,
+            generator=env.generator,
+            device=env.device,
+        )
+        return env.tables.formations[k]
+
+    def cost(self, env: FMAEnv) -> comm.Bits:
+        return _per_env(env, comm.centralized(env.config.num_agents, self.sizes))
 
 
-def make_rule(name: str | int | DivisionRule) -> DivisionRule:
-    """A division rule by name: ``"central"``, ``"random"``, or a formation size (fixed)."""
-    if callable(name):
+random_rule = RandomRule()
+"""RAN: each agent draws its pattern uniformly from C every step."""
+
+
+class FunctionRule(DivisionRule):
+    """A plain callable ``env -> pattern [B, N]`` as a rule; its cost is unknown (NaN bits)."""
+
+    def __init__(self, fn: Callable[[FMAEnv], torch.Tensor]) -> None:
+        super().__init__()
+        self.fn = fn
+
+    def __call__(self, env: FMAEnv) -> torch.Tensor:
+        return self.fn(env)
+
+    def cost(self, env: FMAEnv) -> comm.Bits:
+        return _per_env(env, comm.Bits(math.nan, math.nan))
+
+
+# ---- the decentralised rule pi_f ----
+def division_features(obs: Observation) -> torch.Tensor:
+    """pi_f's input h_i ``[B, N, 6 + 5(N-1)]``: o_i (``obs.local``) then its slot mask as 0/1.
+
+    The mask tells a neighbour at zero from an empty slot; both are what agent i has heard.
+    """
+    return torch.cat([obs.local, obs.local_mask.to(obs.local.dtype)], dim=-1)
+
+
+def division_feature_dim(num_agents: int) -> int:
+    """Width of :func:`division_features` for N agents."""
+    return 6 + 5 * (num_agents - 1)
+
+
+def aggregate_confidence(z: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """phi_i^c = sum of z_j^c over j in {i} U xi_i (information aggregation), ``[..., N, K]``.
+
+    Args:
+        z: ``[..., N, K]`` confidences hat z_j broadcast by every agent.
+        neighbours: ``[..., N, N]`` bool, row i marks xi_i (the diagonal is ignored: i counts
+            once).
+    """
+    n = neighbours.shape[-1]
+    heard = neighbours | torch.eye(n, dtype=torch.bool, device=neighbours.device)
+    return heard.to(z.dtype) @ z
+
+
+class DivisionPolicy(nn.Module):
+    """pi_f: ``forward(h [..., in_dim]) -> hat z [..., K]``, one confidence per formation.
+
+    An MLP on h_i (:func:`division_features`), shared by all agents, with the inputs normalised
+    by running statistics ``obs_norm`` (fitted by the imitation stage). Trained by imitation to
+    regress the central rule's one-hot instruction, so outputs are unbounded reals near {0, 1}.
+    """
+
+    def __init__(self, in_dim: int, num_formations: int, hidden: Sequence[int]) -> None:
+        super().__init__()
+        self.in_dim, self.num_formations, self.hidden = in_dim, num_formations, tuple(hidden)
+        self.obs_norm = RunningMeanStd((in_dim,))
+        self.net = MLP(in_dim, hidden, num_formations, out_gain=0.01)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.net(self.obs_norm.normalize(h))
+
+
+class LearnedRule(DivisionRule):
+    """pi_f (IL/IA-MAPPO): confidence, communication, aggregation, argmax; no central node.
+
+    Each step every agent computes hat z_i = pi_f(h_i), broadcasts it to its neighbours xi_i
+    (``env.obs.neighbours``), sums what it holds (:func:`aggregate_confidence`) and takes
+    c# = argmax phi_i (ties: first). Its teammates under c# come from ``env.observe_team``.
+    Cost per step: up 0, down sum_i |xi_i(t)| * (Omega_s + Omega_z) from the neighbour sets at
+    decision time.
+    """
+
+    def __init__(self, policy: DivisionPolicy, sizes: comm.MessageSizes = PAPER_SIZES) -> None:
+        super().__init__(sizes)
+        self.policy = policy
+
+    def confidence(self, env: FMAEnv) -> torch.Tensor:
+        """hat z ``[B, N, K]`` of every agent for the env's current observation."""
+        h = division_features(env.obs)
+        if h.shape[-1] != self.policy.in_dim:
+            raise ValueError(
+                f"pi_f takes h_i of {self.policy.in_dim} features but env.obs.local gives "
+                f"{h.shape[-1]} (N={env.config.num_agents}); use a policy imitated for this N"
+            )
+        if not bool(torch.isfinite(h).all()):
+            raise ValueError("env.obs.local (pi_f's input h_i) contains NaN or inf")
+        with torch.no_grad():
+            return self.policy(h)
+
+    def __call__(self, env: FMAEnv) -> torch.Tensor:
+        phi = aggregate_confidence(self.confidence(env), env.obs.neighbours)
+        return pattern_from_confidence(env.tables, phi)
+
+    def cost(self, env: FMAEnv) -> comm.Bits:
+        return comm.decentralized(env.obs.neighbours.sum(-1), self.sizes)
+
+
+# ---- by name ----
+RULE_NAMES = ("ce", "central", "lf", "leader", "ran", "random")
+
+
+def make_rule(name: str | int | DivisionRule | DivisionPolicy | Callable) -> DivisionRule:
+    """A division rule by name: ``"ce"``/``"central"`` (pi_f*), ``"lf"``/``"leader"`` (pi_f*',
+    a new rule object), ``"ran"``/``"random"``, a formation size (fixed), a
+    :class:`DivisionPolicy` (pi_f), a :class:`DivisionRule`, or a plain callable
+    ``env -> pattern [B, N]`` (wrapped; its cost is unknown, NaN)."""
+    if isinstance(name, DivisionRule):
         return name
-    if name == "central":
+    if isinstance(name, DivisionPolicy):
+        return LearnedRule(name)
+    if callable(name):
+        return FunctionRule(name)
+    key = name.lower() if isinstance(name, str) else name
+    if key in ("ce", "central"):
         return central_rule
-    if name == "random":
+    if key in ("lf", "leader"):
+        return LeaderFollowerRule()
+    if key in ("ran", "random"):
         return random_rule
-    if isinstance(name, int) or (isinstance(name, str) and name.isdigit()):
-        return fixed_rule(int(name))
+    if (isinstance(key, int) and not isinstance(key, bool)) or (
+        isinstance(key, str) and key.isdigit()
+    ):
+        return fixed_rule(int(key))
     raise ValueError(
-        f"division={name!r}: expected 'central', 'random', a formation size such as 8 or 4, "
-        "or a callable env -> pattern [B, N]"
+        f"division={name!r}: expected one of {', '.join(repr(n) for n in RULE_NAMES)}, a "
+        "formation size such as 8 or 4, a DivisionPolicy, or a callable env -> pattern [B, N]"
     )

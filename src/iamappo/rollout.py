@@ -7,7 +7,8 @@ from collections.abc import Callable
 
 import torch
 
-from iamappo.division import DivisionRule
+from iamappo import comm
+from iamappo.division import DivisionRule, make_rule
 from iamappo.env.core import FMAState
 from iamappo.env.fma import FMAEnv
 
@@ -23,6 +24,7 @@ class Episode:
     events: torch.Tensor  # [T, B, 4] collisions, disconnections, out_of_area, switches
     pattern: torch.Tensor  # [T, B, N] pattern each agent held in step t
     neighbour_count: torch.Tensor  # [T, B, N] |xi_i(t)| after step t
+    bits: torch.Tensor  # [T, B, 2] float64 up-link, down-link bits of the division in step t
     states: list[FMAState]  # T+1 states (initial, then after each step) if recorded, else []
     neighbours: list[torch.Tensor]  # T+1 neighbour matrices [B, N, N] if recorded, else []
 
@@ -39,24 +41,35 @@ class Episode:
         """``[B, 4]`` per-episode event counts."""
         return self.events.sum(0)
 
+    @property
+    def communication(self) -> comm.Bits:
+        """Per-episode bits ``[B]`` (up, down) of the division rule, summed over the T steps."""
+        up, down = self.bits.sum(0).unbind(-1)
+        return comm.Bits(up=up, down=down)
+
 
 def rollout(
     env: FMAEnv,
     policy: Policy,
-    division: DivisionRule,
+    division: DivisionRule | Callable[[FMAEnv], torch.Tensor],
     seed: int | None = None,
     record: bool = False,
 ) -> Episode:
     """Reset ``env`` (re-seeded if ``seed`` is given) and run one full episode in every env.
 
-    Each step: ``pattern = division(env)``, ``action = policy(env, pattern)``, then step.
-    With ``record`` the states and neighbour sets are kept for rendering.
+    Each step: ``pattern = division(env)`` and its cost ``division.cost(env)``, then
+    ``action = policy(env, pattern)`` and step. A plain callable ``division`` is wrapped by
+    :func:`~iamappo.division.make_rule` (its bits are NaN). With ``record`` the states and
+    neighbour sets are kept for rendering.
     """
+    rule = make_rule(division)
     env.reset(seed)
-    rewards, events, patterns, counts = [], [], [], []
+    rewards, events, patterns, counts, bits = [], [], [], [], []
     states, neighbours = ([env.state], [env.obs.neighbours]) if record else ([], [])
     for _ in range(env.config.episode_length):
-        pattern = division(env)
+        pattern = rule(env)
+        cost = rule.cost(env)
+        bits.append(torch.stack([cost.up, cost.down], -1))
         result = env.step(policy(env, pattern), pattern)
         r = result.reward
         rewards.append(torch.stack([r.total, r.formation, r.area, r.evasion, r.alternative], -1))
@@ -72,6 +85,7 @@ def rollout(
         events=torch.stack(events),
         pattern=torch.stack(patterns),
         neighbour_count=torch.stack(counts),
+        bits=torch.stack(bits),
         states=states,
         neighbours=neighbours,
     )
