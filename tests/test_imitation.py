@@ -1,0 +1,196 @@
+"""Stage 3, policy imitation: data, reports on hand-built data, training, artifact, resume."""
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from iamappo import imitation
+from iamappo.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from iamappo.configbase import ConfigError
+from iamappo.division import DivisionPolicy, LearnedRule, division_feature_dim, division_features
+from iamappo.env import FMAConfig, FMAEnv
+from iamappo.env.core import Tables
+from iamappo.imitation import (
+    Demonstrations,
+    ImitationConfig,
+    agreement_report,
+    collect_demonstrations,
+    load_division,
+    lost_teammates,
+    train_imitation,
+)
+from iamappo.mappo.trainer import TrainingError
+from iamappo.rollout import heuristic_policy, random_policy
+from iamappo.runlog import read_csv
+
+# short episodes with the pursuer 1-6 m away: both patterns occur, little chatter
+EASY = FMAConfig(episode_length=10, adversary_init_distance=(1.0, 6.0))
+UPSTREAM = {"meta": {"stage": "scripted"}, "weights_sha256": "0" * 64, "path": "/somewhere"}
+
+
+class Constant(DivisionPolicy):
+    """pi_f stand-in: the same confidence ``[K]`` for every agent."""
+
+    def __init__(self, z: list[float]) -> None:
+        super().__init__(division_feature_dim(8), len(z), (4,))
+        self.z = torch.tensor(z)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.z.expand(*h.shape[:-1], len(self.z))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny networks train several times faster on one thread, more so on a loaded machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def easy_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    config = ImitationConfig(
+        episodes=128, heldout_episodes=64, epochs=30, batch_size=256, lr=3e-3, seed=0
+    )
+    out = tmp_path_factory.mktemp("il")
+    return train_imitation(config, EASY, heuristic_policy, out, UPSTREAM, progress=False)
+
+
+def test_demonstrations_hold_the_central_rules_instructions() -> None:
+    demos = collect_demonstrations(EASY, heuristic_policy, episodes=4, seed=2)
+    assert demos.h.shape == (10, 4, 8, 41) and demos.z.shape == (10, 4, 8, 2)
+    assert bool((demos.z.sum(-1) == 1).all())  # one-hot
+    # the first step is the reset state under seed 2
+    env = FMAEnv(EASY, num_envs=4, seed=2)
+    torch.testing.assert_close(demos.h[0], division_features(env.obs))
+    assert torch.equal(demos.neighbours[0], env.obs.neighbours)
+
+
+def test_lost_teammates_equal_the_envs_team_lost() -> None:
+    env = FMAEnv(FMAConfig(), num_envs=16, seed=4)
+    for _ in range(30):
+        pattern = torch.where(torch.rand(16, 8, generator=env.generator) < 0.5, 8, 4)
+        env.step(random_policy(env, pattern), pattern)
+        h = division_features(env.obs)
+        lost = lost_teammates(env.tables, env.state.pattern, h, env.obs.neighbours)
+        assert torch.equal(lost, env.obs.team_lost)
+
+
+def test_agreement_report_on_hand_built_demonstrations() -> None:
+    tables = Tables(FMAConfig())
+    # one step, one env: agents 0-3 in a 0.3 m square (they hear each other), 4-7 far apart
+    p = torch.tensor([[0, 0], [0.3, 0], [0, 0.3], [0.3, 0.3], [5, 0], [9, 0], [13, 0], [17, 0.0]])
+    h = torch.zeros(1, 1, 8, 41)
+    h[..., :2] = p
+    neighbours = torch.cdist(p, p) < 2.0
+    neighbours.fill_diagonal_(False)
+    z = torch.zeros(1, 1, 8, 2)
+    z[..., :6, 0] = 1.0  # the central rule says F8 to agents 0-5 and F4 to 6-7
+    z[..., 6:, 1] = 1.0
+    demos = Demonstrations(h=h, z=z, neighbours=neighbours[None, None])
+    report = agreement_report(Constant([1.0, 0.0]), demos, tables)  # pi_f: always F8
+    assert report["agreement"] == report["agreement/own"] == 6 / 8
+    assert report["agreement/F8"] == 1.0 and report["agreement/F4"] == 0.0
+    assert report["share/F8"] == 6 / 8 and report["share/F4"] == 2 / 8
+    assert report["loss"] == pytest.approx(2 * 2 / 16)  # two agents off by 1 in both entries
+    # under F8 every agent misses some teammate; under the central rule's pattern agents 0-3
+    # (F8) miss 4-7 and 6-7 (F4) miss their group {4..7} entirely
+    assert report["lost/pi_f"] == 1.0 and report["lost_slots/pi_f"] == (4 * 4 + 4 * 7) / 8
+    assert report["lost/central"] == 1.0
+    assert report["lost_slots/central"] == (4 * 4 + 2 * 7 + 2 * 3) / 8
+
+
+def test_imitation_learns_the_central_rule_on_an_easy_dataset(easy_run: Path) -> None:
+    rows = read_csv(easy_run / "metrics.csv")
+    assert rows["step"] == [float(e) for e in range(1, 31)]
+    assert rows["loss/train"][-1] < 0.25 * rows["loss/train"][0]
+    assert rows["loss/heldout"][-1] < 0.5 * rows["loss/heldout"][0]
+    report = json.loads((easy_run / "division.json").read_text())["report"]
+    majority = max(report["share/F8"], report["share/F4"])
+    assert 0.2 < report["share/F4"] < 0.8  # both patterns are in the held-out episodes
+    assert report["agreement"] >= 0.9 and report["agreement"] > majority + 0.2
+    assert report["agreement/F8"] >= 0.85 and report["agreement/F4"] >= 0.85
+    assert 0.0 <= report["lost/pi_f"] <= 1.0
+
+
+def test_the_division_artifact_round_trips(easy_run: Path) -> None:
+    pi_f, meta = load_division(easy_run, expected_upstream={**UPSTREAM, "path": "/moved"})
+    assert meta["upstream"] == UPSTREAM and meta["imitation"]["episodes"] == 128
+    tree, _, epoch = load_checkpoint(latest_checkpoint(easy_run))
+    assert epoch == 30
+    saved = pi_f.state_dict()
+    assert saved.keys() == tree["policy"].keys()
+    assert all(torch.equal(saved[k], tree["policy"][k]) for k in saved)
+    # the loaded pi_f decides in an env like the trained one
+    env = FMAEnv(EASY, num_envs=2, seed=9)
+    assert LearnedRule(pi_f)(env).shape == (2, 8)
+
+
+def test_a_mismatched_upstream_or_damaged_artifact_is_refused(easy_run: Path, tmp_path: Path):
+    other = {**UPSTREAM, "weights_sha256": "1" * 64}
+    with pytest.raises(CheckpointError, match=r"division\.json.*weights_sha256.*train_imitation"):
+        load_division(easy_run, expected_upstream=other)
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    for name in ("division.json", "division.safetensors"):
+        (damaged / name).write_bytes((easy_run / name).read_bytes())
+    data = bytearray((damaged / "division.safetensors").read_bytes())
+    data[-1] ^= 1
+    (damaged / "division.safetensors").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"division\.safetensors: sha256"):
+        load_division(damaged)
+    with pytest.raises(CheckpointError, match="run the imitation stage"):
+        load_division(tmp_path / "nothing")
+
+
+def test_bad_configs_name_the_field() -> None:
+    for field, value in (
+        ("batch_size", 0),
+        ("epochs", 0),
+        ("episodes", 2.5),
+        ("lr", math.nan),
+        ("hidden_sizes", ()),
+        ("checkpoint_every", 0),
+    ):
+        with pytest.raises(ConfigError, match=rf"ImitationConfig\.{field}="):
+            ImitationConfig(**{field: value})
+    with pytest.raises(ConfigError, match="valid fields are"):
+        ImitationConfig.from_dict({"epoch": 3})
+
+
+TINY = ImitationConfig(episodes=8, heldout_episodes=4, epochs=4, batch_size=64, checkpoint_every=1)
+TINY_ENV = FMAConfig(episode_length=8, adversary_init_distance=(1.0, 6.0))
+
+
+def test_kill_and_resume_equals_uninterrupted(tmp_path: Path, monkeypatch) -> None:
+    whole = train_imitation(
+        TINY, TINY_ENV, heuristic_policy, tmp_path / "a", UPSTREAM, False, False
+    )
+    saves = {"n": 0}
+    real_save = imitation.save_checkpoint
+
+    def save_then_die(*args, **kwargs):
+        real_save(*args, **kwargs)
+        saves["n"] += 1
+        if saves["n"] == 2:
+            raise KeyboardInterrupt  # the process stops right after epoch 2's checkpoint
+
+    monkeypatch.setattr(imitation, "save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train_imitation(TINY, TINY_ENV, heuristic_policy, tmp_path / "b", UPSTREAM, False, False)
+    monkeypatch.setattr(imitation, "save_checkpoint", real_save)
+    assert not (tmp_path / "b" / "division.json").exists()
+    with pytest.raises(TrainingError, match="resume=True"):
+        train_imitation(TINY, TINY_ENV, heuristic_policy, tmp_path / "b", UPSTREAM, False, False)
+    with pytest.raises(CheckpointError, match="lr"):
+        train_imitation(
+            TINY.replace(lr=1e-4), TINY_ENV, heuristic_policy, tmp_path / "b", UPSTREAM, True, False
+        )
+    moved = {**UPSTREAM, "path": "/moved"}  # the student's directory moved: still the same
+    resumed = train_imitation(TINY, TINY_ENV, heuristic_policy, tmp_path / "b", moved, True, False)
+    for name in ("division.safetensors", "metrics.csv"):
+        assert (whole / name).read_bytes() == (resumed / name).read_bytes(), name
