@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -52,6 +53,92 @@ def load_teacher_config(
     return TeacherConfig.from_dict(data)
 
 
+def load_stage_config(cls: Any, path: str | None, overrides: Sequence[str]) -> Any:
+    """A stage's config (``cls.from_dict``) from an optional YAML file, then ``key=value``
+    overrides; ``section.key=value`` sets a field of a nested section (e.g. ``mappo.*``)."""
+    data = yaml.safe_load(Path(path).read_text()) if path else {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of {cls.__name__} fields")
+    for key, value in parse_overrides(overrides).items():
+        section, _, field = key.partition(".")
+        if field:
+            data[section] = {**data.get(section, {}), field: value}
+        else:
+            data[key] = value
+    return cls.from_dict(data)
+
+
+def _print_table(rows: dict[str, dict[str, float]], keys: Sequence[str]) -> None:
+    print("| | " + " | ".join(keys) + " |")
+    print("|---" * (len(keys) + 1) + "|")
+    for name, m in rows.items():
+        print(f"| {name} | " + " | ".join(f"{m[k]:.3f}" for k in keys) + " |")
+
+
+def _distill(args: argparse.Namespace) -> None:
+    from iamappo.distill import DistillConfig, train_student
+
+    config = load_stage_config(DistillConfig, args.config, args.overrides)
+    out = train_student(config, args.teachers, args.out, resume=args.resume)
+    print(f"student written to {out}")
+    if args.episodes:
+        _report_student(out, args.teachers, args.episodes, args.seed)
+
+
+def _report_student(student: str, teachers: Sequence[str], episodes: int, seed: int) -> None:
+    from iamappo.distill import evaluate_student
+
+    for c, r in evaluate_student(student, teachers, episodes=episodes, seed=seed).items():
+        print(
+            f"\nF{c}: action MSE to the teacher on held-out states {r['action_mse']:.5f}; "
+            f"R student / R teacher = {r['penalty_ratio']:.3f} "
+            f"({'meets' if r['meets_bar'] else 'misses'} the bar <= 1/0.9)"
+        )
+        _print_table({"teacher": r["teacher"], "student": r["student"]}, EVAL_KEYS)
+
+
+def _evaluate_student(args: argparse.Namespace) -> None:
+    _report_student(args.run_dir, args.teachers, args.episodes, args.seed)
+
+
+def _imitate(args: argparse.Namespace) -> None:
+    from iamappo.artifacts import artifact_id
+    from iamappo.distill import load_student
+    from iamappo.imitation import (
+        ImitationConfig,
+        evaluate_division,
+        load_division,
+        train_imitation,
+    )
+    from iamappo.teachers import actor_policy
+
+    config = load_stage_config(ImitationConfig, args.config, args.overrides)
+    student, meta = load_student(args.student, device=config.device)
+    env = FMAConfig.from_dict(meta["env"])
+    policy = actor_policy(student)
+    upstream = artifact_id(args.student)
+    out = train_imitation(config, env, policy, args.out, upstream, resume=args.resume)
+    print(f"division policy pi_f written to {out}")
+    if args.episodes:
+        pi_f, _ = load_division(out, device=config.device)
+        report = evaluate_division(pi_f, env, policy, args.episodes, args.seed, config.device)
+        print(f"on {args.episodes} fresh CE-MAPPO episodes (seed {args.seed}):")
+        for key, value in report.items():
+            print(f"  {key:>22s} {value:.4f}")
+
+
+def _finetune(args: argparse.Namespace) -> None:
+    from iamappo.alternative import FinetuneConfig, finetune
+
+    config = load_stage_config(FinetuneConfig, args.config, args.overrides)
+    config = dataclasses.replace(config, division=args.division)
+    out = finetune(config, args.student, args.out, args.division_dir, resume=args.resume)
+    print(f"fine-tuned pi_s ({'AT' if args.division == 'ce' else 'IA'}-MAPPO) written to {out}")
+
+
+EVAL_KEYS = ("R", "R_ci95", "R_f", "R_a", "R_e", "collisions", "out_of_area", "formation_ok")
+
+
 def _train_teacher(args: argparse.Namespace) -> None:
     from iamappo.teachers import train_teacher
 
@@ -64,11 +151,7 @@ def _evaluate_teacher(args: argparse.Namespace) -> None:
     from iamappo.teachers import evaluate_teacher
 
     results = evaluate_teacher(args.run_dir, episodes=args.episodes, seed=args.seed)
-    keys = ["R", "R_ci95", "R_f", "R_a", "R_e", "collisions", "out_of_area", "formation_ok"]
-    print("| policy | " + " | ".join(keys) + " |")
-    print("|---" * (len(keys) + 1) + "|")
-    for name, m in results.items():
-        print(f"| {name} | " + " | ".join(f"{m[k]:.3f}" for k in keys) + " |")
+    _print_table(results, EVAL_KEYS)
 
 
 def _demo(args: argparse.Namespace) -> None:
@@ -139,6 +222,49 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--episodes", type=int, default=600)
     evaluate.add_argument("--seed", type=int, default=12345)
     evaluate.set_defaults(func=_evaluate_teacher)
+
+    def stage(name: str, help: str, upstream: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help)
+        p.add_argument("--out", required=True, help="run directory of this stage")
+        p.add_argument("--config", help="YAML of the stage's config fields")
+        p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+        p.add_argument("overrides", nargs="*", metavar="key=value", help=f"{upstream} overrides")
+        return p
+
+    distill = stage(
+        "distill", "stage 2: distil the teachers into one student pi_s", "DistillConfig"
+    )
+    distill.add_argument("--teachers", nargs="+", required=True, help="teacher run directories")
+    distill.add_argument(
+        "--episodes", type=int, default=600, help="evaluation episodes afterwards (0: none)"
+    )
+    distill.add_argument("--seed", type=int, default=12345, help="seed of the evaluation")
+    distill.set_defaults(func=_distill)
+
+    student = sub.add_parser("evaluate-student", help="student vs each teacher, same episodes")
+    student.add_argument("run_dir")
+    student.add_argument("--teachers", nargs="+", required=True, help="teacher run directories")
+    student.add_argument("--episodes", type=int, default=600)
+    student.add_argument("--seed", type=int, default=12345)
+    student.set_defaults(func=_evaluate_student)
+
+    imitate = stage("imitate", "stage 3: imitate the central rule with pi_f", "ImitationConfig")
+    imitate.add_argument("--student", required=True, help="the distillation run directory")
+    imitate.add_argument(
+        "--episodes", type=int, default=600, help="evaluation episodes afterwards (0: none)"
+    )
+    imitate.add_argument("--seed", type=int, default=12345, help="seed of the evaluation")
+    imitate.set_defaults(func=_imitate)
+
+    tune = stage(
+        "finetune",
+        "stage 4: alternative training of pi_s under a frozen division rule (AT / IA)",
+        "FinetuneConfig (reward, w_at, mappo.*)",
+    )
+    tune.add_argument("--division", choices=["ce", "il"], required=True, help="frozen rule")
+    tune.add_argument("--student", required=True, help="the distillation run directory")
+    tune.add_argument("--division-dir", help="the imitation run directory (--division il)")
+    tune.set_defaults(func=_finetune)
 
     comm = sub.add_parser("comm", help="communication per episode beside the paper's Table III")
     comm.add_argument("--episodes", type=int, default=100, help="episodes run in parallel")
