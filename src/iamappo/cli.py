@@ -136,6 +136,17 @@ def _finetune(args: argparse.Namespace) -> None:
     print(f"fine-tuned pi_s ({'AT' if args.division == 'ce' else 'IA'}-MAPPO) written to {out}")
 
 
+def _plot(args: argparse.Namespace) -> None:
+    from iamappo.plots import CURVES, plot_curves, stage_of
+
+    labels = args.labels or [Path(d).name for d in args.run_dirs]
+    if len(labels) != len(args.run_dirs):
+        raise ConfigError(f"--labels: give one label per run directory ({len(args.run_dirs)})")
+    columns = args.columns or CURVES[stage_of(args.run_dirs[0])]
+    runs = dict(zip(labels, args.run_dirs, strict=True))
+    print(f"wrote {plot_curves(runs, args.out, columns, window=args.window)}")
+
+
 EVAL_KEYS = ("R", "R_ci95", "R_f", "R_a", "R_e", "collisions", "out_of_area", "formation_ok")
 
 
@@ -265,6 +276,14 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--student", required=True, help="the distillation run directory")
     tune.add_argument("--division-dir", help="the imitation run directory (--division il)")
     tune.set_defaults(func=_finetune)
+
+    plot = sub.add_parser("plot", help="learning curves of run directories (metrics.csv) as PNG")
+    plot.add_argument("run_dirs", nargs="+", help="run directories of one stage")
+    plot.add_argument("--out", required=True, help="PNG file")
+    plot.add_argument("--columns", nargs="+", help="metrics.csv columns (default: by stage)")
+    plot.add_argument("--labels", nargs="+", help="legend label per run (default: dir names)")
+    plot.add_argument("--window", type=int, default=10, help="trailing-mean window (rows)")
+    plot.set_defaults(func=_plot)
 
     comm = sub.add_parser("comm", help="communication per episode beside the paper's Table III")
     comm.add_argument("--episodes", type=int, default=100, help="episodes run in parallel")
