@@ -128,6 +128,24 @@ def test_collect_stores_each_teachers_mean_action_on_its_own_observations(
     assert capped_is_newest(loaded)
 
 
+def test_noisy_collection_visits_other_states_and_still_labels_with_the_mean(
+    teachers: dict[int, Path],
+) -> None:
+    loaded = load_teachers(list(teachers.values()))
+    plain = collect(loaded, episodes=2, capacity=10_000, num_envs=2, seed=3, noise=0.0)
+    noisy = collect(loaded, episodes=2, capacity=10_000, num_envs=2, seed=3, noise=1.0)
+    again = collect(loaded, episodes=2, capacity=10_000, num_envs=2, seed=3, noise=1.0)
+    for c, memory in noisy.items():
+        obs, action = memory.contents()
+        with torch.no_grad():
+            assert torch.equal(action, loaded.actors[c](obs))  # labels: the teacher's mean
+        per_step = 2 * ENV.num_agents
+        plain_obs = plain[c].contents()[0]
+        assert torch.equal(obs[:per_step], plain_obs[:per_step])  # same initial states
+        assert not torch.equal(obs[per_step:], plain_obs[per_step:])  # then the noise acts
+        assert torch.equal(obs, again[c].contents()[0])  # seeded
+
+
 def capped_is_newest(loaded: distill.Teachers) -> bool:
     full = collect(loaded, episodes=3, capacity=10_000, num_envs=4, seed=1)[8].contents()[0]
     capped = collect(loaded, episodes=3, capacity=100, num_envs=4, seed=1)[8].contents()[0]

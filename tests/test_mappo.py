@@ -208,3 +208,22 @@ def test_a_tiny_run_on_an_easy_task_improves_the_return(tmp_path: Path) -> None:
     first, last = sum(returns[:3]) / 3, sum(returns[-3:]) / 3
     assert first < -3000  # the untrained swarm sits on the pursuer
     assert last > 0.6 * first  # the penalty fell by at least 40 % in 12 updates
+
+
+def test_held_std_and_frozen_input_statistics_survive_training(tmp_path: Path) -> None:
+    start = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY).actor
+    start.obs_norm.update(torch.randn(50, ENV.team_obs_dim) * 3 + 1)
+    initial = {k: v.clone() for k, v in start.state_dict().items()}
+    config = dataclasses.replace(
+        TINY, learn_std=False, init_log_std=-1.5, update_obs_norm=False, checkpoint_every=4
+    )
+    learner = run(tmp_path / "held", config, init_actor=start.state_dict())
+    actor = learner.actor.state_dict()
+    assert torch.equal(actor["log_std"], torch.full((2,), -1.5))
+    for key in ("obs_norm.mean", "obs_norm.var", "obs_norm.count"):
+        assert torch.equal(actor[key], initial[key]), key
+    assert not torch.equal(actor["mean.net.0.weight"], initial["mean.net.0.weight"])
+    # the defaults learn the std and move the statistics
+    learner = run(tmp_path / "free", dataclasses.replace(TINY, checkpoint_every=4))
+    assert not torch.equal(learner.actor.log_std.detach(), torch.full((2,), TINY.init_log_std))
+    assert float(learner.actor.obs_norm.count) > 1.0

@@ -9,6 +9,7 @@ centres together, to the paper's R(t): R + w_at * R_at, or R_at alone.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,14 @@ AT_REWARDS = ("R+R_at", "R_at")
 
 
 def _default_mappo() -> MAPPOConfig:
-    return MAPPOConfig(total_env_steps=500_000)
+    # pi_s's input statistics stay as distilled, and the std is held small: see
+    # docs/assumptions.md, "Alternative training"
+    return MAPPOConfig(
+        total_env_steps=500_000,
+        update_obs_norm=False,
+        learn_std=False,
+        init_log_std=math.log(0.3),
+    )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -69,6 +69,10 @@ class DistillConfig(ConfigBase):
     capacity: int = 102_400
     """Lambda: pairs (h'_i, a_c) the replay memory keeps per formation, the newest (FIFO). One
     pair per agent-step: 64 episodes x 200 steps x 8 agents = 102,400."""
+    noise: float = 1.0
+    """Scale of the teachers' own action noise while they collect (0: mean actions, the
+    paper's plain distillation; 1: their learned std). Labels are always their mean action;
+    held-out episodes are played without noise."""
     epochs: int = 100
     """Passes over the replay memory."""
     batch_size: int = 1024
@@ -96,6 +100,7 @@ class DistillConfig(ConfigBase):
         for name in ("epochs", "batch_size", "checkpoint_every", "keep_checkpoints"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
         need(self.lr > 0, "lr", "must be > 0")
+        need(self.noise >= 0, "noise", "must be >= 0")
         need(
             self.hidden_sizes is None
             or (len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes)),
@@ -221,34 +226,54 @@ def load_teachers(teacher_dirs: TeacherDirs, device: str = "cpu") -> Teachers:
 
 
 def collect(
-    teachers: Teachers, episodes: int, capacity: int, num_envs: int = 64, seed: int = 0
+    teachers: Teachers,
+    episodes: int,
+    capacity: int,
+    num_envs: int = 64,
+    seed: int = 0,
+    noise: float = 0.0,
 ) -> dict[int, ReplayMemory]:
     """Fill one :class:`ReplayMemory` per formation c with teacher c's play in fixed F_c.
 
-    Each teacher plays ``episodes`` whole episodes, ``num_envs`` at a time, acting with its mean
-    action (``teachers.actor_policy``) on h'_i = ``env.observe_team(pattern)[0]``; every
-    agent-step stores (h'_i ``[obs_dim]``, raw mean action ``[2]``). The envs are seeded with
-    ``seed`` and their generator runs on across batches. Returns ``{c: memory}``.
+    Each teacher plays ``episodes`` whole episodes, ``num_envs`` at a time, on h'_i =
+    ``env.observe_team(pattern)[0]``; every agent-step stores (h'_i ``[obs_dim]``, the raw mean
+    action ``[2]``). With ``noise = 0`` the teacher acts with its mean; with ``noise > 0`` it
+    acts with mean + noise x its learned std x N(0, 1) (its own exploration, scaled), so the
+    memory also holds the states a slightly-off student drifts into, each labelled with the
+    teacher's mean (DART). The envs and the noise are seeded with ``seed`` and run on across
+    batches. Returns ``{c: memory}``.
     """
     memories: dict[int, ReplayMemory] = {}
     env = FMAEnv(teachers.env, num_envs=min(num_envs, episodes), device=teachers.device)
+    generator = torch.Generator(teachers.device).manual_seed(seed)
     for c, actor in teachers.actors.items():
         memory = ReplayMemory(capacity, teachers.env.team_obs_dim, device=teachers.device)
         for start in range(0, episodes, env.num_envs):
             kept = min(env.num_envs, episodes - start)  # the last batch may need fewer envs
-            policy = _recorder(actor_policy(actor), memory, kept)
+            policy = _recorder(actor, memory, kept, noise, generator)
             rollout(env, policy, fixed_rule(c), seed=seed if start == 0 else None)
         memories[c] = memory
     return memories
 
 
-def _recorder(policy: Policy, memory: ReplayMemory, envs: int) -> Policy:
-    """``policy``, storing (h'_i, action) of the first ``envs`` envs in ``memory`` each step."""
+def _recorder(
+    actor: GaussianActor,
+    memory: ReplayMemory,
+    envs: int,
+    noise: float,
+    generator: torch.Generator,
+) -> Policy:
+    """``actor`` acting (with ``noise``), storing (h'_i, its mean action) of the first ``envs``
+    envs in ``memory`` each step."""
+    mean_policy = actor_policy(actor)
 
     def recording(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
-        action = policy(env, pattern)
+        action = mean_policy(env, pattern)
         obs = env.observe_team(pattern)[0]
         memory.add(obs[:envs].flatten(0, 1), action[:envs].flatten(0, 1))
+        if noise > 0:
+            eps = torch.randn(action.shape, generator=generator, device=action.device)
+            action = action + noise * actor.log_std.detach().exp() * eps
         return action
 
     return recording
@@ -290,7 +315,12 @@ def train_student(
 
     # collect: the replay memory B, and held-out pairs from other episodes
     replay = collect(
-        teachers, config.episodes_per_teacher, config.capacity, config.num_envs, config.seed
+        teachers,
+        config.episodes_per_teacher,
+        config.capacity,
+        config.num_envs,
+        config.seed,
+        config.noise,
     )
     holdout_pairs = config.holdout_episodes * teachers.env.episode_length * teachers.env.num_agents
     holdout = collect(

@@ -43,6 +43,12 @@ class MAPPOConfig(ConfigBase):
     """Hidden widths of actor and critic."""
     init_log_std: float = -0.5
     """Initial log std of the Gaussian policy."""
+    update_obs_norm: bool = True
+    """Update the actor's input statistics between iterations; False keeps the initial
+    actor's (fine-tuning: the statistics are part of the function pi_s was trained to be)."""
+    learn_std: bool = True
+    """Learn the log std; False holds it at ``init_log_std`` all run (also over a policy
+    loaded with ``init_actor``), so training explores exactly that much."""
     credit: str = "agent"
     """``agent``: each agent learns from its own share of R (its R_a and R_e terms and its
     group's R_f split among the group), with a critic that gives one value per agent;

@@ -114,6 +114,7 @@ class MAPPO:
         dev = torch.device(config.device)
         torch.manual_seed(config.seed)
         self.actor = GaussianActor(obs_dim, 2, config.hidden_sizes, config.init_log_std).to(dev)
+        self.actor.log_std.requires_grad_(config.learn_std)
         heads = num_agents if config.credit == "agent" else 1
         self.critic = Critic(state_dim, config.hidden_sizes, heads).to(dev)
         self.value_norm = RunningMeanStd().to(dev)
@@ -188,7 +189,8 @@ class MAPPO:
                     stats,
                 )
         # input statistics move between iterations only, so the ratio of the first minibatch is 1
-        self.actor.obs_norm.update(rollout.obs)
+        if c.update_obs_norm:
+            self.actor.obs_norm.update(rollout.obs)
         self.critic.state_norm.update(rollout.state)
         var = returns.var()
         explained = 1.0 - (returns - old_values).var() / var if var > 0 else torch.tensor(0.0)
@@ -388,6 +390,9 @@ def train(
         partial = tree["partial"].to(env.device)
     elif init_actor is not None:
         learner.actor.load_state_dict(init_actor)
+        if not config.learn_std:
+            with torch.no_grad():
+                learner.actor.log_std.fill_(config.init_log_std)
     runlog = RunLog(run_dir, EPISODE_COLUMNS + UPDATE_COLUMNS, resume_step=iteration or None)
     total = config.num_iterations
     bar = tqdm(total=total, initial=iteration, disable=not progress, desc="MAPPO", unit="it")
