@@ -39,12 +39,7 @@ TINY = MAPPOConfig(
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_student(path: Path, seed: int = 0) -> Path:
@@ -55,7 +50,9 @@ def make_student(path: Path, seed: int = 0) -> Path:
 
 def make_division(path: Path, student: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
-    pi_f = DivisionPolicy(division_feature_dim(ENV.num_agents), ENV.num_formations, (16,))
+    pi_f = DivisionPolicy(
+        division_feature_dim(ENV.num_agents, ENV.num_formations), ENV.num_formations, (16,)
+    )
     save_division(path, pi_f, {"stage": "imitation", "upstream": artifact_id(student)})
     return path
 

@@ -51,13 +51,7 @@ TINY = DistillConfig(
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny networks: on a shared 2-core machine, extra threads only add contention."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_teacher(out: Path, formation: int, env: FMAConfig = ENV, seed: int = 0) -> Path:

@@ -48,7 +48,7 @@ class FixedConfidence(DivisionPolicy):
     """pi_f stand-in that outputs a given confidence matrix ``[N, K]`` for every env."""
 
     def __init__(self, z: torch.Tensor) -> None:
-        super().__init__(division_feature_dim(z.shape[0]), z.shape[1], (4,))
+        super().__init__(division_feature_dim(z.shape[0], z.shape[1]), z.shape[1], (4,))
         self.z = z
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
@@ -163,14 +163,16 @@ def test_learned_rule_aggregates_over_real_neighbour_sets_and_reshapes() -> None
     assert mask[0, 3].tolist() == [False] * 7  # agent 3 hears nobody
 
 
-def test_division_features_are_o_i_and_its_mask() -> None:
+def test_division_features_are_o_i_its_mask_and_the_current_pattern() -> None:
     env = FMAEnv(num_envs=1)
-    place(env, CLUSTERS[None], torch.tensor([[5.0, 5.0]]), torch.full((1, 8), 8))
-    h = division_features(env.obs)
-    assert h.shape == (1, 8, division_feature_dim(8)) == (1, 8, 41)
+    place(env, CLUSTERS[None], torch.tensor([[5.0, 5.0]]), torch.tensor([[8] * 4 + [4] * 4]))
+    h = division_features(env)
+    assert h.shape == (1, 8, division_feature_dim(8, 2)) == (1, 8, 43)
     torch.testing.assert_close(h[..., :34], env.obs.local)
     # agent 0 hears 1 and 2 (slots 0 and 1 of the 7 others)
-    assert h[0, 0, 34:].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert h[0, 0, 34:41].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # one-hot of each agent's current pattern over C = (8, 4)
+    assert h[0, :, 41:].tolist() == [[1.0, 0.0]] * 4 + [[0.0, 1.0]] * 4
 
 
 def test_learned_rule_refuses_non_finite_or_misshapen_input() -> None:
@@ -190,8 +192,8 @@ def test_learned_rule_refuses_non_finite_or_misshapen_input() -> None:
         initial_formation=4,
     )
     small = FMAEnv(four, num_envs=1)
-    with pytest.raises(ValueError, match=r"41 features but env\.obs\.local gives 21"):
-        LearnedRule(DivisionPolicy(41, 2, (8,)))(small)
+    with pytest.raises(ValueError, match=r"43 features but this env gives 22 \(N=4, K=1\)"):
+        LearnedRule(DivisionPolicy(43, 2, (8,)))(small)
 
 
 # ---- the leader-follower rule ----
@@ -291,7 +293,7 @@ def test_rollout_records_the_bits_of_each_decision() -> None:
     assert ce.communication.up.tolist() == [12 * 576.0] * 3
     assert ce.communication.down.tolist() == [12 * 8.0] * 3
     torch.manual_seed(0)
-    il = rollout(env, heuristic_policy, LearnedRule(DivisionPolicy(41, 2, (8,))), seed=1)
+    il = rollout(env, heuristic_policy, LearnedRule(DivisionPolicy(43, 2, (8,))), seed=1)
     # the decision of step t hears the neighbour sets left by step t - 1 (at t = 0: the reset's)
     env.reset(1)
     first = env.obs.neighbours.sum((-1, -2))
@@ -307,7 +309,7 @@ def test_make_rule_names() -> None:
     assert make_rule("ran") is make_rule("Random") is random_rule
     lf = make_rule("lf")
     assert isinstance(lf, LeaderFollowerRule) and lf is not make_rule("leader")
-    assert isinstance(make_rule(DivisionPolicy(41, 2, (8,))), LearnedRule)
+    assert isinstance(make_rule(DivisionPolicy(43, 2, (8,))), LearnedRule)
     assert isinstance(make_rule(lambda env: env.state.pattern), FunctionRule)
     assert make_rule(lf) is lf
     env = FMAEnv(num_envs=1)

@@ -35,20 +35,14 @@ class Constant(DivisionPolicy):
     """pi_f stand-in: the same confidence ``[K]`` for every agent."""
 
     def __init__(self, z: list[float]) -> None:
-        super().__init__(division_feature_dim(8), len(z), (4,))
+        super().__init__(division_feature_dim(8, 2), len(z), (4,))
         self.z = torch.tensor(z)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         return self.z.expand(*h.shape[:-1], len(self.z))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny networks train several times faster on one thread, more so on a loaded machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
@@ -62,11 +56,11 @@ def easy_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_demonstrations_hold_the_central_rules_instructions() -> None:
     demos = collect_demonstrations(EASY, heuristic_policy, episodes=4, seed=2)
-    assert demos.h.shape == (10, 4, 8, 41) and demos.z.shape == (10, 4, 8, 2)
+    assert demos.h.shape == (10, 4, 8, 43) and demos.z.shape == (10, 4, 8, 2)
     assert bool((demos.z.sum(-1) == 1).all())  # one-hot
     # the first step is the reset state under seed 2
     env = FMAEnv(EASY, num_envs=4, seed=2)
-    torch.testing.assert_close(demos.h[0], division_features(env.obs))
+    torch.testing.assert_close(demos.h[0], division_features(env))
     assert torch.equal(demos.neighbours[0], env.obs.neighbours)
 
 
@@ -75,7 +69,7 @@ def test_lost_teammates_equal_the_envs_team_lost() -> None:
     for _ in range(30):
         pattern = torch.where(torch.rand(16, 8, generator=env.generator) < 0.5, 8, 4)
         env.step(random_policy(env, pattern), pattern)
-        h = division_features(env.obs)
+        h = division_features(env)
         lost = lost_teammates(env.tables, env.state.pattern, h, env.obs.neighbours)
         assert torch.equal(lost, env.obs.team_lost)
 
@@ -84,7 +78,7 @@ def test_agreement_report_on_hand_built_demonstrations() -> None:
     tables = Tables(FMAConfig())
     # one step, one env: agents 0-3 in a 0.3 m square (they hear each other), 4-7 far apart
     p = torch.tensor([[0, 0], [0.3, 0], [0, 0.3], [0.3, 0.3], [5, 0], [9, 0], [13, 0], [17, 0.0]])
-    h = torch.zeros(1, 1, 8, 41)
+    h = torch.zeros(1, 1, 8, 43)
     h[..., :2] = p
     neighbours = torch.cdist(p, p) < 2.0
     neighbours.fill_diagonal_(False)

@@ -60,20 +60,20 @@ TeacherDirs = Mapping[int, str | Path] | Sequence[str | Path]
 class DistillConfig(ConfigBase):
     """Policy distillation, eq. (distillation update); defaults are those we ship."""
 
-    episodes_per_teacher: int = 64
+    episodes_per_teacher: int = 384
     """Episodes of T steps each teacher plays in its own formation to fill the replay memory."""
     holdout_episodes: int = 8
     """Further episodes per teacher (seed + 1), never trained on: the held-out loss."""
     num_envs: int = 64
     """B, episodes played in parallel while collecting."""
-    capacity: int = 102_400
+    capacity: int = 614_400
     """Lambda: pairs (h'_i, a_c) the replay memory keeps per formation, the newest (FIFO). One
-    pair per agent-step: 64 episodes x 200 steps x 8 agents = 102,400."""
+    pair per agent-step: 384 episodes x 200 steps x 8 agents = 614,400."""
     noise: float = 1.0
     """Scale of the teachers' own action noise while they collect (0: mean actions, the
     paper's plain distillation; 1: their learned std). Labels are always their mean action;
     held-out episodes are played without noise."""
-    epochs: int = 100
+    epochs: int = 50
     """Passes over the replay memory."""
     batch_size: int = 1024
     """Pairs per gradient step, all formations mixed, drawn without replacement per epoch."""

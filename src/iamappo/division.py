@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from iamappo import comm
-from iamappo.env.core import FMAState, Observation, Tables
+from iamappo.env.core import FMAState, Tables
 from iamappo.networks import MLP, RunningMeanStd
 
 if TYPE_CHECKING:
@@ -202,17 +202,24 @@ class FunctionRule(DivisionRule):
 
 
 # ---- the decentralised rule pi_f ----
-def division_features(obs: Observation) -> torch.Tensor:
-    """pi_f's input h_i ``[B, N, 6 + 5(N-1)]``: o_i (``obs.local``) then its slot mask as 0/1.
+def division_features(env: FMAEnv) -> torch.Tensor:
+    """pi_f's input h_i ``[B, N, 6 + 5(N-1) + K]`` for the env's current state: o_i
+    (``obs.local``), its slot mask as 0/1, and a one-hot of the pattern agent i holds now.
 
-    The mask tells a neighbour at zero from an empty slot; both are what agent i has heard.
+    The mask tells a neighbour at zero from an empty slot; the pattern is agent i's own: the
+    central rule it imitates measures beta_i from the centre of i's *current* group.
     """
-    return torch.cat([obs.local, obs.local_mask.to(obs.local.dtype)], dim=-1)
+    obs = env.obs
+    current = torch.nn.functional.one_hot(
+        env.tables.pattern_index(env.state.pattern), env.config.num_formations
+    )
+    dtype = obs.local.dtype
+    return torch.cat([obs.local, obs.local_mask.to(dtype), current.to(dtype)], dim=-1)
 
 
-def division_feature_dim(num_agents: int) -> int:
-    """Width of :func:`division_features` for N agents."""
-    return 6 + 5 * (num_agents - 1)
+def division_feature_dim(num_agents: int, num_formations: int) -> int:
+    """Width of :func:`division_features` for N agents and K formations."""
+    return 6 + 5 * (num_agents - 1) + num_formations
 
 
 def aggregate_confidence(z: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
@@ -262,11 +269,12 @@ class LearnedRule(DivisionRule):
 
     def confidence(self, env: FMAEnv) -> torch.Tensor:
         """hat z ``[B, N, K]`` of every agent for the env's current observation."""
-        h = division_features(env.obs)
+        h = division_features(env)
         if h.shape[-1] != self.policy.in_dim:
             raise ValueError(
-                f"pi_f takes h_i of {self.policy.in_dim} features but env.obs.local gives "
-                f"{h.shape[-1]} (N={env.config.num_agents}); use a policy imitated for this N"
+                f"pi_f takes h_i of {self.policy.in_dim} features but this env gives "
+                f"{h.shape[-1]} (N={env.config.num_agents}, K={env.config.num_formations}); "
+                "use a policy imitated for this N and C"
             )
         if not bool(torch.isfinite(h).all()):
             raise ValueError("env.obs.local (pi_f's input h_i) contains NaN or inf")

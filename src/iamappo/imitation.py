@@ -132,7 +132,7 @@ def collect_demonstrations(
     with torch.no_grad():
         for _ in range(env_config.episode_length):
             instruction = central_confidence(env.tables, env.state)
-            h.append(division_features(env.obs))
+            h.append(division_features(env))
             z.append(instruction)
             neighbours.append(env.obs.neighbours)
             pattern = pattern_from_confidence(env.tables, instruction)
@@ -259,7 +259,9 @@ def train_imitation(
 
     torch.manual_seed(config.seed)
     pi_f = DivisionPolicy(
-        division_feature_dim(env_config.num_agents), env_config.num_formations, config.hidden_sizes
+        division_feature_dim(env_config.num_agents, env_config.num_formations),
+        env_config.num_formations,
+        config.hidden_sizes,
     ).to(dev)
     pi_f.obs_norm.update(h)
     optim = torch.optim.Adam(pi_f.parameters(), lr=config.lr)
