@@ -1,0 +1,313 @@
+"""``iamappo reproduce``: every stage of the paper, cached and resumable, then the report.
+
+Stages, each in its own directory under the run root::
+
+    teacher8  teacher4  ->  student  ->  division  ->  at_ce  at_il  ->  evaluation  ->  report
+
+A stage is cached by the sha256 of its configuration and of its upstream artifacts' identities
+(``stage.json`` records it when the stage finishes). A second run skips every stage whose key is
+unchanged; a changed parameter re-runs that stage and, through the identities, everything
+downstream of it. A stage that was interrupted (a directory without ``stage.json``) resumes
+from its last checkpoint; one whose configuration changed is started again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from iamappo.alternative import FinetuneConfig, finetune
+from iamappo.artifacts import artifact_id
+from iamappo.checkpoint import CheckpointError
+from iamappo.distill import DistillConfig, load_student, train_student
+from iamappo.env.config import ConfigError, FMAConfig
+from iamappo.imitation import DIVISION_META, ImitationConfig, train_imitation
+from iamappo.mappo.config import MAPPOConfig
+from iamappo.teachers import TeacherConfig, actor_policy, train_teacher
+
+log = logging.getLogger(__name__)
+
+STAGE_FILE = "stage.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """Every stage's configuration for one reproduction.
+
+    ``seconds`` are rough per-stage wall times on 2 CPU cores, used only for the ETA.
+    """
+
+    name: str
+    env: FMAConfig
+    teacher8: MAPPOConfig
+    teacher4: MAPPOConfig
+    distill: DistillConfig
+    imitation: ImitationConfig
+    finetune: MAPPOConfig
+    episodes: int
+    seconds: dict[str, float]
+
+    def with_seed(self, seed: int) -> Preset:
+        """The preset with every stage seeded from ``seed`` (evaluation: ``10_000 + seed``)."""
+        if seed < 0:
+            raise ConfigError(f"seed={seed}: must be >= 0")
+        return dataclasses.replace(
+            self,
+            teacher8=dataclasses.replace(self.teacher8, seed=seed),
+            teacher4=dataclasses.replace(self.teacher4, seed=seed),
+            distill=dataclasses.replace(self.distill, seed=seed),
+            imitation=dataclasses.replace(self.imitation, seed=seed),
+            finetune=dataclasses.replace(self.finetune, seed=seed),
+        )
+
+
+def _finetune_mappo(steps: int, **kw: Any) -> MAPPOConfig:
+    return dataclasses.replace(FinetuneConfig().mappo, total_env_steps=steps, **kw)
+
+
+PRESETS: dict[str, Preset] = {
+    "paper": Preset(
+        name="paper",
+        env=FMAConfig(),
+        teacher8=MAPPOConfig(total_env_steps=3_000_000),
+        teacher4=MAPPOConfig(total_env_steps=1_000_000),
+        distill=DistillConfig(),
+        imitation=ImitationConfig(),
+        finetune=_finetune_mappo(500_000),
+        episodes=600,
+        seconds={
+            "teacher8": 420,
+            "teacher4": 120,
+            "student": 160,
+            "division": 30,
+            "at_ce": 70,
+            "at_il": 70,
+            "evaluation": 20,
+            "report": 15,
+        },
+    ),
+    "quick": Preset(
+        name="quick",
+        env=FMAConfig(),
+        teacher8=MAPPOConfig(total_env_steps=1_000_000),
+        teacher4=MAPPOConfig(total_env_steps=500_000),
+        distill=DistillConfig(episodes_per_teacher=96, capacity=153_600, epochs=30),
+        imitation=ImitationConfig(episodes=128, epochs=20),
+        finetune=_finetune_mappo(200_000),
+        episodes=600,
+        seconds={
+            "teacher8": 140,
+            "teacher4": 60,
+            "student": 30,
+            "division": 15,
+            "at_ce": 30,
+            "at_il": 30,
+            "evaluation": 20,
+            "report": 15,
+        },
+    ),
+    "smoke": Preset(
+        name="smoke",
+        env=FMAConfig(episode_length=20),
+        teacher8=MAPPOConfig(
+            total_env_steps=2_000,
+            num_envs=16,
+            rollout_steps=10,
+            update_epochs=2,
+            hidden_sizes=(16, 16),
+        ),
+        teacher4=MAPPOConfig(
+            total_env_steps=2_000,
+            num_envs=16,
+            rollout_steps=10,
+            update_epochs=2,
+            hidden_sizes=(16, 16),
+        ),
+        distill=DistillConfig(
+            episodes_per_teacher=4,
+            holdout_episodes=2,
+            num_envs=4,
+            capacity=640,
+            epochs=2,
+            batch_size=256,
+        ),
+        imitation=ImitationConfig(
+            episodes=8, heldout_episodes=4, epochs=2, batch_size=256, hidden_sizes=(16,)
+        ),
+        finetune=_finetune_mappo(800, num_envs=8, rollout_steps=10, update_epochs=2),
+        episodes=16,
+        seconds={
+            "teacher8": 2,
+            "teacher4": 2,
+            "student": 2,
+            "division": 1,
+            "at_ce": 2,
+            "at_il": 2,
+            "evaluation": 2,
+            "report": 8,
+        },
+    ),
+}
+"""``smoke`` checks the pipeline in seconds (numbers mean nothing); ``quick`` finishes in minutes
+and shows what its budget allows; ``paper`` is the budget our reported results use."""
+
+
+def stage_key(config: dict[str, Any], upstream: dict[str, Any]) -> str:
+    """sha256 of a stage's configuration and its upstream artifacts' identities."""
+    text = json.dumps({"config": config, "upstream": upstream}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def division_id(run_dir: Path) -> dict[str, Any]:
+    """Identity of the imitation stage's artifact (stage + sha256 of its weights)."""
+    meta = json.loads((run_dir / DIVISION_META).read_text())
+    return {"stage": "imitation", "weights_sha256": meta["weights_sha256"]}
+
+
+def _identity(run_dir: Path) -> dict[str, Any]:
+    if (run_dir / DIVISION_META).exists():
+        return division_id(run_dir)
+    return {k: v for k, v in artifact_id(run_dir).items() if k != "path"}
+
+
+class Pipeline:
+    """Runs the stages of one preset under ``root``, each cached by its key."""
+
+    def __init__(self, root: str | Path, preset: Preset, progress: bool = True) -> None:
+        self.root = Path(root)
+        self.preset = preset
+        self.progress = progress
+        self.ran: list[str] = []  # stages that ran (not cached) in this call
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def stage(
+        self,
+        name: str,
+        config: dict[str, Any],
+        upstream: list[str],
+        run: Callable[[Path, bool], Any],
+    ) -> Path:
+        """Run stage ``name`` into ``root/name`` unless its key is unchanged; return the dir.
+
+        ``run(out_dir, resume)`` does the work. ``upstream`` names the stages it reads.
+        """
+        out = self.root / name
+        ids = {u: _identity(self.root / u) for u in upstream}
+        key = stage_key(config, ids)
+        record = out / STAGE_FILE
+        if record.exists():
+            if json.loads(record.read_text()).get("key") == key:
+                return out
+            log.info("%s: configuration or upstream changed, running it again", name)
+            shutil.rmtree(out)
+        start = time.perf_counter()
+        if out.exists():  # interrupted: resume, unless it was started under another config
+            try:
+                run(out, True)
+            except CheckpointError as err:
+                log.info("%s: cannot resume (%s), starting again", name, err)
+                shutil.rmtree(out)
+                run(out, False)
+        else:
+            run(out, False)
+        document = {
+            "stage": name,
+            "key": key,
+            "config": config,
+            "upstream": ids,
+            "seconds": time.perf_counter() - start,
+        }
+        tmp = out / f".{STAGE_FILE}.tmp"
+        tmp.write_text(json.dumps(document, indent=2) + "\n")
+        os.replace(tmp, record)
+        self.ran.append(name)
+        return out
+
+    def run(self) -> dict[str, Path]:
+        """Every stage in order (the report last); returns each stage's directory."""
+        p = self.preset
+        steps: list[tuple[str, Callable[[], Path]]] = [
+            ("teacher8", lambda: self._teacher(8, p.teacher8)),
+            ("teacher4", lambda: self._teacher(4, p.teacher4)),
+            ("student", self._student),
+            ("division", self._division),
+            ("at_ce", lambda: self._finetune("ce")),
+            ("at_il", lambda: self._finetune("il")),
+        ]
+        total = sum(p.seconds.get(name, 1.0) for name, _ in steps)
+        dirs: dict[str, Path] = {}
+        with tqdm(
+            total=total,
+            disable=not self.progress,
+            desc=f"reproduce {p.name}",
+            unit="s",
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| stage {postfix} [{elapsed}<{remaining}]",
+            position=0,
+        ) as bar:
+            for name, step in steps:
+                bar.set_postfix_str(name)
+                dirs[name] = step()
+                bar.update(p.seconds.get(name, 1.0))
+        return dirs
+
+    def _teacher(self, formation: int, mappo: MAPPOConfig) -> Path:
+        config = TeacherConfig(formation=formation, env=self.preset.env, mappo=mappo)
+        return self.stage(
+            f"teacher{formation}",
+            config.to_dict(),
+            [],
+            lambda out, resume: train_teacher(config, out, resume, progress=self.progress),
+        )
+
+    def _student(self) -> Path:
+        config = self.preset.distill
+        teachers = [self.root / "teacher8", self.root / "teacher4"]
+        return self.stage(
+            "student",
+            config.to_dict(),
+            ["teacher8", "teacher4"],
+            lambda out, resume: train_student(config, teachers, out, resume, self.progress),
+        )
+
+    def _division(self) -> Path:
+        config = self.preset.imitation
+        student_dir = self.root / "student"
+
+        def run(out: Path, resume: bool) -> Path:
+            student, meta = load_student(student_dir)
+            env = FMAConfig.from_dict(meta["env"])
+            upstream = artifact_id(student_dir)
+            return train_imitation(
+                config, env, actor_policy(student), out, upstream, resume, self.progress
+            )
+
+        return self.stage("division", config.to_dict(), ["student"], run)
+
+    def _finetune(self, division: str) -> Path:
+        config = FinetuneConfig(division=division, mappo=self.preset.finetune)
+        upstream = ["student"] + (["division"] if division == "il" else [])
+        division_dir = self.root / "division" if division == "il" else None
+        return self.stage(
+            f"at_{division}",
+            config.to_dict(),
+            upstream,
+            lambda out, resume: finetune(
+                config, self.root / "student", out, division_dir, resume, self.progress
+            ),
+        )
+
+
+def eta_minutes(preset: Preset) -> float:
+    """The preset's rough wall time in minutes on 2 CPU cores."""
+    return math.fsum(preset.seconds.values()) / 60
