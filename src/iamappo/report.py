@@ -1,0 +1,169 @@
+"""``report.md`` and its figures: the paper's Table III, Fig. 3, Fig. 4a/4b and claims, measured.
+
+Inputs are per-method summaries (``{name: {"R", "R_ci95", "R_per_step", "R_per_step_ci95", the
+terms, the events, "comm_up_kb", "comm_down_kb", "comm_kb"}}``, per episode unless named per
+step) and the fine-tuning runs' ``metrics.csv``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from iamappo.comm import BITS_PER_KB, PAPER_TABLE_III, Bits, table_iii
+from iamappo.methods import METHODS
+from iamappo.runlog import read_csv
+
+Summary = Mapping[str, float]
+EVENTS = ("collisions", "disconnections", "out_of_area", "switches")
+PAPER_SHARE_OF_CE = {"IL": 0.341, "IA": 0.392}
+"""The paper's IL/IA communication as a fraction of CE's (Table III: 4.48/13.14, 5.15/13.14)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """One of the paper's claims, checked on our numbers."""
+
+    text: str
+    holds: bool | None  # None: not measurable here (a method missing)
+    numbers: str
+
+
+def r_at_trend(metrics_csv: str | Path, fraction: float = 0.2) -> tuple[float, float]:
+    """Mean ``episode/R_at`` over the first and the last ``fraction`` of the logged episodes."""
+    values = [v for v in read_csv(metrics_csv)["episode/R_at"] if math.isfinite(v)]
+    if not values:
+        raise ValueError(f"{metrics_csv}: no finished episodes logged")
+    k = max(1, int(len(values) * fraction))
+    return sum(values[:k]) / k, sum(values[-k:]) / k
+
+
+def check_claims(
+    methods: Mapping[str, Summary], r_at: Mapping[str, tuple[float, float]]
+) -> list[Claim]:
+    """The paper's claims (SPEC, "What works means") on per-method summaries.
+
+    ``r_at``: per fine-tuning run (``"CE"``, ``"IL"``), R_at at the start and end of training.
+    R is a penalty (negative), so "within 10 %" compares the penalties: |R_IA| <= 1.1 |R_CE|.
+    """
+
+    def r(name: str) -> float | None:
+        return methods[name]["R"] if name in methods else None
+
+    def fmt(*names: str) -> str:
+        return ", ".join(f"{n} {r(n):.1f}" for n in names if r(n) is not None)
+
+    claims = []
+    present = [n for n in METHODS if n in methods]
+    worst = min(present, key=lambda n: methods[n]["R"]) if present else None
+    claims.append(
+        Claim(
+            "RAN-MAPPO is the worst on average R(t)",
+            None if "RAN" not in methods else worst == "RAN",
+            ", ".join(f"{n} {methods[n]['R']:.1f}" for n in present),
+        )
+    )
+    pairs = (
+        ("CE-MAPPO beats IL-MAPPO", ("CE", "IL"), lambda a, b: a > b),
+        ("AT-MAPPO >= CE-MAPPO", ("AT", "CE"), lambda a, b: a >= b),
+        ("IA-MAPPO within 10 % of CE-MAPPO", ("IA", "CE"), lambda a, b: -a <= 1.1 * -b),
+    )
+    for text, (a, b), test in pairs:
+        ok = None if r(a) is None or r(b) is None else bool(test(r(a), r(b)))
+        claims.append(Claim(text, ok, fmt(a, b)))
+    for name in ("IL", "IA"):
+        if name in methods and "CE" in methods and "LF" in methods:
+            ce, lf = methods["CE"]["comm_kb"], methods["LF"]["comm_kb"]
+            kb = methods[name]["comm_kb"]
+            ok = kb < 0.5 * ce and kb < 0.5 * lf
+            numbers = (
+                f"{name} {kb:.2f} kB = {kb / ce:.1%} of CE, {kb / lf:.1%} of LF "
+                f"(paper {PAPER_SHARE_OF_CE[name]:.1%} of CE)"
+            )
+        else:
+            ok, numbers = None, "a method is missing"
+        claims.append(
+            Claim(f"{name}-MAPPO communication well under half of CE and LF", ok, numbers)
+        )
+    for run, (start, end) in r_at.items():
+        claims.append(
+            Claim(
+                f"R_at improves during fine-tuning under {run} (Fig. 4b)",
+                end > start,
+                f"first 20 % of episodes {start:.1f}, last 20 % {end:.1f}",
+            )
+        )
+    return claims
+
+
+def _figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def plot_returns(methods: Mapping[str, Summary], out: str | Path) -> Path:
+    """Fig. 3: average R(t) per step of each method, with 95 % CIs."""
+    names = list(methods)
+    fig = _figure(6.4, 3.6)
+    ax = fig.add_subplot(1, 1, 1)
+    means = [methods[n]["R_per_step"] for n in names]
+    errors = [methods[n]["R_per_step_ci95"] for n in names]
+    ax.bar(names, means, yerr=errors, capsize=4, color="#4c72b0")
+    ax.set_ylabel("average R(t) per step")
+    ax.set_title("Average reward of each method (95 % CI)")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out)
+    return Path(out)
+
+
+def plot_events(methods: Mapping[str, Summary], out: str | Path) -> Path:
+    """Fig. 4a: event counts per episode of each method."""
+    names = list(methods)
+    fig = _figure(4.0 * len(EVENTS), 3.4)
+    for k, event in enumerate(EVENTS):
+        ax = fig.add_subplot(1, len(EVENTS), k + 1)
+        ax.bar(names, [methods[n][event] for n in names], color=f"C{k}")
+        ax.set_title(f"{event} per episode", fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out)
+    return Path(out)
+
+
+def communication_markdown(methods: Mapping[str, Summary]) -> str:
+    """Table III: our per-episode communication (kB) of each method beside the paper's."""
+    rows = []
+    for name, m in methods.items():
+        bits = Bits(m["comm_up_kb"] * BITS_PER_KB, m["comm_down_kb"] * BITS_PER_KB)
+        paper = METHODS[name].paper_row if name in METHODS else None
+        rows.append((name, paper if paper in PAPER_TABLE_III else None, bits))
+    return table_iii(rows)
+
+
+def methods_markdown(methods: Mapping[str, Summary]) -> str:
+    """Per-method R (± 95 % CI), terms and events per episode."""
+    keys = ("R_f", "R_a", "R_e", "R_at", *EVENTS)
+    head = "| method | R per episode | R per step | " + " | ".join(keys) + " |"
+    lines = [head, "|---" * (3 + len(keys)) + "|"]
+    for name, m in methods.items():
+        cells = [
+            f"{m['R']:.1f} ± {m['R_ci95']:.1f}",
+            f"{m['R_per_step']:.3f} ± {m['R_per_step_ci95']:.3f}",
+            *(f"{m[k]:.1f}" for k in keys),
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def claims_markdown(claims: Sequence[Claim]) -> str:
+    word = {True: "holds", False: "**does not hold**", None: "not measured"}
+    lines = ["| claim | ours | verdict |", "|---|---|---|"]
+    lines += [f"| {c.text} | {c.numbers} | {word[c.holds]} |" for c in claims]
+    return "\n".join(lines)
