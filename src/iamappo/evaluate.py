@@ -1,0 +1,382 @@
+"""Evaluation: the six methods on the same seeded episodes, summarised and written to disk.
+
+Every method runs the same E episodes (common random numbers): one batch of B = E envs built with
+``FMAEnv(config, num_envs=E, seed=seed)`` and reset by ``rollout(..., seed=seed)``, so every
+method starts from the same E initial states. The env configuration is the student's (its
+``policy.json`` ``env``). Per method the per-episode returns, event counts and bits are kept
+(:class:`MethodResult`), and :meth:`MethodResult.metrics` reduces them to the fields of
+:data:`METRIC_FIELDS`. :func:`write` stores ``metrics.json`` (schema ``iamappo-metrics``,
+version 1, checked by :func:`validate_metrics`), ``metrics.csv`` and ``metrics.md``; the schema
+is documented in ``docs/evaluation.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import time
+import uuid
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from iamappo import comm
+from iamappo.artifacts import artifact_id
+from iamappo.checkpoint import CheckpointError
+from iamappo.distill import load_student
+from iamappo.division import DivisionRule
+from iamappo.env.config import FMAConfig
+from iamappo.env.fma import FMAEnv
+from iamappo.imitation import load_division
+from iamappo.methods import METHODS, Artifacts, Method, build, method
+from iamappo.rollout import Episode, Policy, rollout
+
+SCHEMA = "iamappo-metrics"
+SCHEMA_VERSION = 1
+Z_95 = 1.96  # two-sided 95 % normal quantile
+ARTIFACT_FIELDS = ("student", "division", "at_ce", "at_il")
+
+TEXT_FIELDS = ("paper_row", "division", "policy")
+"""Per-method text fields: the paper's Table III row, the division rule and the pi_s used."""
+
+METRIC_FIELDS: dict[str, str] = {
+    "R_per_step": "mean R(t) per step",
+    "R_per_step_ci95": "95 % CI half-width of R_per_step",
+    "R_per_episode": "mean per-episode return sum_t R(t)",
+    "R_per_episode_ci95": "95 % CI half-width of R_per_episode",
+    "R_f": "mean per-episode sum of R_f",
+    "R_a": "mean per-episode sum of R_a",
+    "R_e": "mean per-episode sum of R_e",
+    "R_at": "mean per-episode sum of R_at",
+    "collisions": "adversary collisions (agent-steps) per episode",
+    "disconnections": "teammate pairs beyond delta_com, summed over steps, per episode",
+    "out_of_area": "agent-steps outside the target area per episode",
+    "switches": "formation switches per episode",
+    "comm_up_kB": "up-link kB per episode (1 kB = 1000 B)",
+    "comm_down_kB": "down-link kB per episode",
+    "comm_overall_kB": "up + down kB per episode",
+    "wall_time_s": "wall time of the method's rollout (s)",
+}
+"""Per-method numeric fields of ``metrics.json`` and ``metrics.csv``, with their meaning."""
+
+_NON_NEGATIVE = ("collisions", "disconnections", "out_of_area", "switches", "wall_time_s")
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodResult:
+    """One method on the E evaluation episodes."""
+
+    method: Method
+    returns: torch.Tensor  # [E, 5] float64 per-episode sums of R, R_f, R_a, R_e, R_at
+    events: torch.Tensor  # [E, 4] float64 per-episode counts of Episode.EVENT_NAMES
+    communication: comm.Bits  # up, down: [E] float64 per-episode bits of the division rule
+    steps: int  # T, steps per episode
+    wall_time_s: float  # env construction and rollout
+
+    def metrics(self) -> dict[str, float | str]:
+        """The fields of :data:`TEXT_FIELDS` and :data:`METRIC_FIELDS` for this method."""
+        r = self.returns[:, 0]
+        r_step, r_step_ci = mean_ci95(r / self.steps)
+        r_episode, r_episode_ci = mean_ci95(r)
+        kb = self.communication.kilobytes()
+        out: dict[str, float | str] = {
+            "paper_row": self.method.paper_row,
+            "division": self.method.division,
+            "policy": self.method.policy,
+            "R_per_step": r_step,
+            "R_per_step_ci95": r_step_ci,
+            "R_per_episode": r_episode,
+            "R_per_episode_ci95": r_episode_ci,
+        }
+        means = self.returns.mean(0)
+        out |= {name: float(means[k]) for k, name in enumerate(Episode.REWARD_NAMES) if k > 0}
+        events = self.events.mean(0)
+        out |= {name: float(events[k]) for k, name in enumerate(Episode.EVENT_NAMES)}
+        out["comm_up_kB"] = float(kb.up.mean())
+        out["comm_down_kB"] = float(kb.down.mean())
+        out["comm_overall_kB"] = float(kb.total.mean())
+        out["wall_time_s"] = self.wall_time_s
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationResult:
+    """Every evaluated method on the same ``episodes`` episodes of seed ``seed``."""
+
+    episodes: int
+    seed: int
+    env: FMAConfig
+    artifacts: dict[str, dict[str, Any] | None]  # identity of each given artifact, else None
+    methods: dict[str, MethodResult]  # by method name, in evaluation order
+    skipped: dict[str, str]  # method name -> why it was not evaluated (missing artifact)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``metrics.json`` document (see ``docs/evaluation.md``)."""
+        return {
+            "schema": SCHEMA,
+            "version": SCHEMA_VERSION,
+            "episodes": self.episodes,
+            "seed": self.seed,
+            "env": self.env.to_dict(),
+            "artifacts": self.artifacts,
+            "methods": {name: m.metrics() for name, m in self.methods.items()},
+            "skipped": self.skipped,
+        }
+
+
+def mean_ci95(values: torch.Tensor) -> tuple[float, float]:
+    """(mean, 95 % CI half-width 1.96 * std / sqrt(E)) of ``values [E]``, E >= 2.
+
+    ``std`` is the sample standard deviation (E - 1 in the denominator).
+    """
+    if values.numel() < 2:
+        raise ValueError(f"a confidence interval needs >= 2 values, got {values.numel()}")
+    x = values.to(torch.float64)
+    return float(x.mean()), float(Z_95 * x.std() / math.sqrt(x.numel()))
+
+
+def measure(
+    m: Method,
+    env_config: FMAConfig,
+    rule: DivisionRule,
+    policy: Policy,
+    episodes: int,
+    seed: int,
+    device: str = "cpu",
+) -> MethodResult:
+    """Run ``episodes`` episodes of (``rule``, ``policy``) as one batch; reset with ``seed``."""
+    start = time.perf_counter()
+    env = FMAEnv(env_config, num_envs=episodes, device=device, seed=seed)
+    episode = rollout(env, policy, rule, seed=seed)
+    bits = episode.communication
+    if env.device.type == "cuda":
+        torch.cuda.synchronize(env.device)
+    wall = time.perf_counter() - start
+    return MethodResult(
+        method=m,
+        returns=episode.returns.to("cpu", torch.float64),
+        events=episode.event_totals.to("cpu", torch.float64),
+        communication=comm.Bits(up=bits.up.to("cpu"), down=bits.down.to("cpu")),
+        steps=env_config.episode_length,
+        wall_time_s=wall,
+    )
+
+
+def evaluate_methods(
+    artifacts: Artifacts,
+    names: Sequence[str] = tuple(METHODS),
+    episodes: int = 600,
+    seed: int = 12345,
+    device: str = "cpu",
+    skip_missing: bool = False,
+) -> EvaluationResult:
+    """Each method of ``names`` on the same ``episodes`` seeded episodes (one batch per method).
+
+    The env configuration is the student's. A method whose artifact is not given
+    (``Artifacts.division``, ``at_ce`` or ``at_il`` is None) raises the ValueError of
+    :func:`iamappo.methods.build`, or with ``skip_missing`` is left out and listed in
+    ``EvaluationResult.skipped``. A corrupt or mismatched artifact always raises
+    CheckpointError. Raises ValueError for an unknown name, ``episodes < 2`` or nothing left
+    to evaluate.
+    """
+    if episodes < 2:
+        raise ValueError(f"episodes={episodes}: a confidence interval needs >= 2 episodes")
+    chosen = list(dict.fromkeys(method(n).name for n in names))
+    if not chosen:
+        raise ValueError(f"names is empty: give some of {list(METHODS)}")
+    _, meta = load_student(artifacts.student)
+    env_config = FMAConfig.from_dict(meta["env"])
+    identities = artifact_identities(artifacts)
+    results: dict[str, MethodResult] = {}
+    skipped: dict[str, str] = {}
+    for name in chosen:
+        try:
+            rule, policy = build(name, artifacts, device=device)
+        except CheckpointError:
+            raise
+        except ValueError as err:  # names are valid (checked above): an artifact is not given
+            if not skip_missing:
+                raise
+            skipped[name] = str(err)
+            continue
+        results[name] = measure(METHODS[name], env_config, rule, policy, episodes, seed, device)
+    if not results:
+        raise ValueError(f"no method could be evaluated: {skipped}")
+    return EvaluationResult(episodes, seed, env_config, identities, results, skipped)
+
+
+def artifact_identities(artifacts: Artifacts) -> dict[str, dict[str, Any] | None]:
+    """``{field: identity or None}`` of every artifact given; pi_f's is its division.json's
+    ``weights_sha256`` (checked against the weights), the others' :func:`artifact_id`."""
+    out: dict[str, dict[str, Any] | None] = {}
+    for field in ARTIFACT_FIELDS:
+        path = getattr(artifacts, field)
+        if path is None:
+            out[field] = None
+        elif field == "division":
+            _, meta = load_division(path)
+            out[field] = {
+                "stage": "imitation",
+                "weights_sha256": meta["weights_sha256"],
+                "path": str(Path(path).resolve()),
+            }
+        else:
+            out[field] = artifact_id(path)
+    return out
+
+
+def communication_table(result: EvaluationResult) -> str:
+    """Markdown: each method's mean per-episode communication (kB) beside the paper's Table III."""
+    rows = []
+    for name, m in result.methods.items():
+        bits = comm.Bits(
+            up=float(m.communication.up.mean()), down=float(m.communication.down.mean())
+        )
+        rows.append((f"{name}-MAPPO", m.method.paper_row, bits))
+    return comm.table_iii(rows)
+
+
+# ---- files ----
+def write(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:
+    """Write ``metrics.json``, ``metrics.csv`` and ``metrics.md`` into ``out_dir``, each
+    atomically; return their paths by name. The document is validated before anything is
+    written."""
+    doc = result.to_dict()
+    validate_metrics(doc)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / "metrics.json", "csv": out / "metrics.csv", "md": out / "metrics.md"}
+    _write_atomic(paths["json"], json.dumps(doc, indent=2) + "\n")
+    _write_atomic(paths["csv"], metrics_csv(doc))
+    _write_atomic(paths["md"], metrics_markdown(doc))
+    return paths
+
+
+def metrics_csv(doc: Mapping[str, Any]) -> str:
+    """CSV text of a metrics document: a header, then one row per method."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["method", *TEXT_FIELDS, *METRIC_FIELDS])
+    for name, row in doc["methods"].items():
+        writer.writerow([name, *(row[k] for k in TEXT_FIELDS), *(row[k] for k in METRIC_FIELDS)])
+    return buffer.getvalue()
+
+
+def metrics_markdown(doc: Mapping[str, Any]) -> str:
+    """A markdown table of a metrics document, one row per method (values per episode)."""
+    head = (
+        "| method | R/step (±95 % CI) | R/episode (±95 % CI) | R_f | R_a | R_e | R_at "
+        "| collisions | disconnections | out of area | switches | up kB | down kB | overall kB "
+        "| wall s |"
+    )
+    lines = [
+        f"{doc['episodes']} episodes, seed {doc['seed']}; per-episode means unless marked.",
+        "",
+        head,
+        "|" + "---|" * head.count(" |"),
+    ]
+    for name, m in doc["methods"].items():
+        cells = [
+            name,
+            f"{m['R_per_step']:.3f} ± {m['R_per_step_ci95']:.3f}",
+            f"{m['R_per_episode']:.1f} ± {m['R_per_episode_ci95']:.1f}",
+            *(f"{m[k]:.1f}" for k in ("R_f", "R_a", "R_e", "R_at")),
+            *(f"{m[k]:.2f}" for k in Episode.EVENT_NAMES),
+            *(f"{m[k]:.2f}" for k in ("comm_up_kB", "comm_down_kB", "comm_overall_kB")),
+            f"{m['wall_time_s']:.1f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+# ---- schema ----
+def validate_metrics(doc: Any) -> None:
+    """Check a loaded ``metrics.json`` against schema ``iamappo-metrics`` version 1.
+
+    Raises ValueError naming the offending key (e.g. ``methods.CE.R_per_episode_ci95``) if a
+    required key is missing, a value has the wrong type, a number is not finite, a CI half-width,
+    an event count or a communication figure is negative, or ``env`` is not a valid FMAConfig.
+    """
+    _expect(isinstance(doc, dict), "metrics.json", "must be a JSON object")
+    for key in ("schema", "version", "episodes", "seed", "env", "artifacts", "methods", "skipped"):
+        _expect(key in doc, key, "is missing")
+    _expect(doc["schema"] == SCHEMA, "schema", f"is {doc['schema']!r}, expected {SCHEMA!r}")
+    _expect(
+        doc["version"] == SCHEMA_VERSION and _is_int(doc["version"]),
+        "version",
+        f"is {doc['version']!r}; this code reads version {SCHEMA_VERSION}",
+    )
+    _expect(_is_int(doc["episodes"]) and doc["episodes"] >= 2, "episodes", "must be an int >= 2")
+    _expect(_is_int(doc["seed"]), "seed", "must be an int")
+    _expect(isinstance(doc["env"], dict), "env", "must be an object (FMAConfig.to_dict())")
+    try:
+        FMAConfig.from_dict(doc["env"])
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"metrics.json: env is not a valid FMAConfig: {err}") from err
+    _validate_artifacts(doc["artifacts"])
+    methods = doc["methods"]
+    _expect(isinstance(methods, dict) and methods, "methods", "must be a non-empty object")
+    for name, row in methods.items():
+        _expect(name in METHODS, f"methods.{name}", f"is not a method; expected {list(METHODS)}")
+        _validate_method(name, row)
+    skipped = doc["skipped"]
+    _expect(isinstance(skipped, dict), "skipped", "must be an object")
+    for name, why in skipped.items():
+        _expect(isinstance(why, str), f"skipped.{name}", "must be a string")
+
+
+def _validate_artifacts(artifacts: Any) -> None:
+    _expect(isinstance(artifacts, dict), "artifacts", "must be an object")
+    for field in ARTIFACT_FIELDS:
+        key = f"artifacts.{field}"
+        _expect(field in artifacts, key, "is missing")
+        identity = artifacts[field]
+        if identity is None and field != "student":
+            continue
+        _expect(isinstance(identity, dict), key, "must be an artifact identity object")
+        for part in ("stage", "weights_sha256"):
+            _expect(isinstance(identity.get(part), str), f"{key}.{part}", "must be a string")
+
+
+def _validate_method(name: str, row: Any) -> None:
+    prefix = f"methods.{name}"
+    _expect(isinstance(row, dict), prefix, "must be an object")
+    for key in TEXT_FIELDS:
+        _expect(key in row, f"{prefix}.{key}", "is missing")
+        _expect(isinstance(row[key], str), f"{prefix}.{key}", "must be a string")
+    for key in METRIC_FIELDS:
+        where = f"{prefix}.{key}"
+        _expect(key in row, where, "is missing")
+        value = row[key]
+        _expect(_is_number(value), where, f"must be a number, got {value!r}")
+        _expect(math.isfinite(value), where, f"is {value}: must be finite")
+        if key.endswith("_ci95") or key.startswith("comm_") or key in _NON_NEGATIVE:
+            _expect(value >= 0, where, f"is {value}: must be >= 0")
+
+
+def _expect(ok: bool, key: str, problem: str) -> None:
+    if not ok:
+        raise ValueError(f"metrics.json: {key} {problem}")
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)

@@ -1,0 +1,262 @@
+"""Evaluation of the six methods on common episodes, its files and schema, and method GIFs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+from pathlib import Path
+
+import pytest
+import torch
+from PIL import Image
+
+from iamappo import comm, evaluate
+from iamappo.alternative import FinetuneConfig
+from iamappo.artifacts import artifact_id, save_actor
+from iamappo.division import DivisionPolicy, division_feature_dim
+from iamappo.env.config import FMAConfig
+from iamappo.evaluate import (
+    METRIC_FIELDS,
+    TEXT_FIELDS,
+    MethodResult,
+    communication_table,
+    evaluate_methods,
+    mean_ci95,
+    validate_metrics,
+    write,
+)
+from iamappo.imitation import save_division
+from iamappo.methods import METHODS, Artifacts
+from iamappo.networks import GaussianActor
+from iamappo.render_method import render_method
+from iamappo.rollout import rollout
+
+ENV = FMAConfig(episode_length=10)
+E = 8
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "evaluation.md"
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory: pytest.TempPathFactory) -> Artifacts:
+    """A tiny student, a pi_f imitated under it, and 'fine-tuned' copies of the student itself,
+    so CE and AT (and IL and IA) act with the same policy under the same rule."""
+    root = tmp_path_factory.mktemp("artifacts")
+    torch.manual_seed(0)
+    actor = GaussianActor(ENV.team_obs_dim, 2, (16, 16), init_log_std=-0.5)
+    student = save_actor(
+        root / "student", actor, {"stage": "student", "env": ENV.to_dict(), "teachers": {}}
+    )
+    pi_f = DivisionPolicy(
+        division_feature_dim(ENV.num_agents, ENV.num_formations), ENV.num_formations, (16,)
+    )
+    save_division(root / "division", pi_f, {"stage": "imitation", "upstream": artifact_id(student)})
+    division_meta = json.loads((root / "division" / "division.json").read_text())
+    tuned = {}
+    for name, under in (("at_ce", None), ("at_il", division_meta["weights_sha256"])):
+        meta = {
+            "stage": "finetune",
+            "env": ENV.to_dict(),
+            "finetune": FinetuneConfig(division="ce" if under is None else "il").to_dict(),
+            "student": {k: v for k, v in artifact_id(student).items() if k != "path"},
+            "division_policy": None
+            if under is None
+            else {"stage": "imitation", "weights_sha256": under},
+        }
+        tuned[name] = save_actor(root / name, actor, meta)
+    return Artifacts(student, root / "division", tuned["at_ce"], tuned["at_il"])
+
+
+@pytest.fixture(scope="module")
+def evaluated(artifacts: Artifacts):
+    """All six methods on E episodes, and each method's episode recorded whole."""
+    recorded = []
+
+    def recording_rollout(env, policy, division, seed=None, record=False):
+        episode = rollout(env, policy, division, seed=seed, record=True)
+        recorded.append(episode)
+        return episode
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluate, "rollout", recording_rollout)
+        result = evaluate_methods(artifacts, episodes=E, seed=7)
+    return result, dict(zip(result.methods, recorded, strict=True))
+
+
+def test_every_method_starts_from_the_same_states(evaluated) -> None:
+    result, episodes = evaluated
+    assert list(result.methods) == list(METHODS)
+    first = episodes["RAN"].states[0]
+    for name, episode in episodes.items():
+        start = episode.states[0]
+        for field in ("p", "v", "p_e", "v_e", "pattern"):
+            assert torch.equal(getattr(start, field), getattr(first, field)), (name, field)
+    assert not torch.equal(first.p[0], first.p[1])  # E different episodes, not one repeated
+
+
+@pytest.mark.parametrize("a, b", [("CE", "AT"), ("IL", "IA")])
+def test_same_rule_and_policy_give_identical_episodes(evaluated, a: str, b: str) -> None:
+    result, _ = evaluated
+    ra, rb = result.methods[a], result.methods[b]
+    assert torch.equal(ra.returns, rb.returns)
+    assert torch.equal(ra.events, rb.events)
+    assert torch.equal(ra.communication.down, rb.communication.down)
+
+
+def test_a_method_alone_gives_what_it_gave_among_others(artifacts: Artifacts, evaluated) -> None:
+    result, _ = evaluated
+    alone = evaluate_methods(artifacts, ["ce"], episodes=E, seed=7).methods["CE"]
+    assert torch.equal(alone.returns, result.methods["CE"].returns)
+    assert torch.equal(alone.events, result.methods["CE"].events)
+
+
+def test_ci95_on_a_hand_computed_case() -> None:
+    mean, ci = mean_ci95(torch.tensor([1.0, 2.0, 3.0, 4.0]))
+    # sample variance (2.25 + 0.25 + 0.25 + 2.25) / 3 = 5/3; CI = 1.96 * sqrt(5/3) / sqrt(4)
+    assert mean == 2.5
+    assert ci == pytest.approx(1.96 * math.sqrt(5 / 3) / 2, rel=1e-12)
+    with pytest.raises(ValueError, match=">= 2 values"):
+        mean_ci95(torch.tensor([1.0]))
+
+    returns = torch.zeros(4, 5, dtype=torch.float64)
+    returns[:, 0] = torch.tensor([-10.0, -20.0, -30.0, -40.0])
+    zero = torch.zeros(4, dtype=torch.float64)
+    result = MethodResult(METHODS["CE"], returns, torch.zeros(4, 4), comm.Bits(zero, zero), 10, 0.5)
+    m = result.metrics()
+    assert m["R_per_episode"] == -25.0
+    assert m["R_per_episode_ci95"] == pytest.approx(10 * ci, rel=1e-12)
+    assert m["R_per_step"] == -2.5
+    assert m["R_per_step_ci95"] == pytest.approx(ci, rel=1e-12)
+
+
+def test_communication_equals_the_papers_formulas(evaluated) -> None:
+    result, episodes = evaluated
+    t, n = ENV.episode_length, ENV.num_agents
+    per_episode = {  # bits per step (up, down), section II-B
+        "CE": (n * 64 + 64, n * 1),
+        "RAN": (n * 64 + 64, n * 1),
+        "LF": ((n - 1) * 64, (n - 1) * 1),
+    }
+    for name, (up, down) in per_episode.items():
+        bits = result.methods[name].communication
+        assert torch.equal(bits.up, torch.full((E,), float(up * t), dtype=torch.float64))
+        assert torch.equal(bits.down, torch.full((E,), float(down * t), dtype=torch.float64))
+        m = result.methods[name].metrics()
+        assert m["comm_up_kB"] == pytest.approx(up * t / 8000, rel=1e-12)
+        assert m["comm_overall_kB"] == pytest.approx((up + down) * t / 8000, rel=1e-12)
+    assert result.methods["CE"].metrics()["comm_overall_kB"] == pytest.approx(0.73, rel=1e-12)
+    # decentralised: sum over the T decision steps of sum_i |xi_i(t)| * (Omega_s + Omega_z)
+    heard = torch.stack(episodes["IL"].neighbours[:-1]).sum((0, 2, 3)).to(torch.float64)
+    assert torch.equal(result.methods["IL"].communication.down, heard * 4)
+    assert result.methods["IL"].metrics()["comm_up_kB"] == 0.0
+    table = communication_table(result)
+    assert "| CE-MAPPO | 0.72 | 0.01 | 0.73 | CE/RAN-MAPPO | 11.70 | 1.44 | 13.14 |" in table
+    assert "| IL-MAPPO | - |" in table
+
+
+def test_files_round_trip_and_validate(evaluated, tmp_path: Path) -> None:
+    result, _ = evaluated
+    paths = write(result, tmp_path / "eval")
+    doc = json.loads(paths["json"].read_text())
+    validate_metrics(doc)
+    assert doc == json.loads(json.dumps(result.to_dict()))
+    assert doc["artifacts"]["student"]["stage"] == "student"
+    assert doc["artifacts"]["division"]["stage"] == "imitation"
+    assert FMAConfig.from_dict(doc["env"]) == ENV
+    rows = list(csv.DictReader(paths["csv"].open()))
+    assert [r["method"] for r in rows] == list(METHODS)
+    assert list(rows[0]) == ["method", *TEXT_FIELDS, *METRIC_FIELDS]
+    assert float(rows[1]["R_per_episode"]) == doc["methods"]["CE"]["R_per_episode"]
+    table = [line for line in paths["md"].read_text().splitlines() if line.startswith("|")]
+    assert len(table) == 2 + len(METHODS)
+    assert [line.split(" | ")[0] for line in table[2:]] == [f"| {m}" for m in METHODS]
+    assert not list((tmp_path / "eval").glob(".*tmp*"))
+
+
+def _corrupt(doc: dict, path: str, value) -> dict:
+    doc = json.loads(json.dumps(doc))
+    *parents, last = path.split(".")
+    node = doc
+    for key in parents:
+        node = node[key]
+    if value is KeyError:
+        del node[last]
+    else:
+        node[last] = value
+    return doc
+
+
+@pytest.mark.parametrize(
+    "path, value, message",
+    [
+        ("seed", KeyError, "seed is missing"),
+        ("schema", "other", "schema is 'other'"),
+        ("version", 2, "version is 2"),
+        ("methods.CE.R_per_step", KeyError, "methods.CE.R_per_step is missing"),
+        ("methods.IA.R_per_episode", math.nan, "methods.IA.R_per_episode is nan"),
+        ("methods.LF.comm_down_kB", math.inf, "methods.LF.comm_down_kB is inf"),
+        ("methods.CE.R_per_episode_ci95", -1.0, "methods.CE.R_per_episode_ci95 is -1.0"),
+        ("methods.RAN.collisions", "3", "methods.RAN.collisions must be a number"),
+        ("methods.CE.paper_row", None, "methods.CE.paper_row must be a string"),
+        ("artifacts.student", None, "artifacts.student must be an artifact identity"),
+        ("env.num_agents", 0, "env is not a valid FMAConfig"),
+    ],
+)
+def test_a_corrupt_metrics_json_is_refused(evaluated, path: str, value, message: str) -> None:
+    result, _ = evaluated
+    doc = json.loads(json.dumps(result.to_dict()))
+    validate_metrics(doc)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        validate_metrics(_corrupt(doc, path, value))
+
+
+def test_a_nan_read_back_from_disk_is_refused(evaluated, tmp_path: Path) -> None:
+    result, _ = evaluated
+    text = json.dumps(_corrupt(result.to_dict(), "methods.AT.R_f", math.nan))
+    assert "NaN" in text
+    with pytest.raises(ValueError, match=r"methods\.AT\.R_f is nan"):
+        validate_metrics(json.loads(text))
+
+
+def test_a_method_without_its_artifact_is_refused_or_skipped(artifacts: Artifacts) -> None:
+    only_student = Artifacts(artifacts.student)
+    with pytest.raises(ValueError, match="method IA needs the division artifact"):
+        evaluate_methods(only_student, ["CE", "IA"], episodes=2)
+    result = evaluate_methods(only_student, ["CE", "IA"], episodes=2, skip_missing=True)
+    assert list(result.methods) == ["CE"]
+    assert "needs the division artifact" in result.skipped["IA"]
+    assert result.to_dict()["artifacts"]["division"] is None
+    with pytest.raises(ValueError, match="no method could be evaluated"):
+        evaluate_methods(only_student, ["AT"], episodes=2, skip_missing=True)
+    with pytest.raises(ValueError, match="expected one of"):
+        evaluate_methods(only_student, ["XX"], episodes=2, skip_missing=True)
+    with pytest.raises(ValueError, match=">= 2 episodes"):
+        evaluate_methods(only_student, ["CE"], episodes=1)
+
+
+def test_render_method_writes_a_gif_of_every_frame_every_th_state(
+    artifacts: Artifacts, tmp_path: Path
+) -> None:
+    drawn = render_method(artifacts, "ia", tmp_path / "ia.gif", seed=3, frame_every=3, num_envs=4)
+    expected = len(range(0, ENV.episode_length + 1, 3))  # states 0, 3, 6, 9 of T + 1 = 11
+    assert drawn.gif == tmp_path / "ia.gif" and drawn.frames == expected
+    assert drawn.method == "IA" and 0 <= drawn.env_index < 4
+    assert drawn.reunited <= drawn.split
+    with Image.open(drawn.gif) as gif:
+        assert gif.n_frames == expected
+        assert gif.size == (960, 480)
+    again = render_method(artifacts, "CE", tmp_path / "ce.gif", frame_every=5, pick=2, num_envs=4)
+    assert again.env_index == 2 and again.frames == 3
+    with pytest.raises(ValueError, match="pick=4"):
+        render_method(artifacts, "CE", tmp_path / "x.gif", pick=4, num_envs=4)
+
+
+def test_the_docs_document_every_metric_field() -> None:
+    documented = set(re.findall(r"^\| `([A-Za-z_0-9.]+)` \|", DOCS.read_text(), flags=re.M))
+    for key in (*TEXT_FIELDS, *METRIC_FIELDS):
+        assert f"methods.NAME.{key}" in documented, key
+    for key in ("schema", "version", "episodes", "seed", "env", "artifacts", "skipped"):
+        assert key in documented, key
