@@ -19,8 +19,8 @@ from iamappo.runlog import RunLog
 
 def summary(r: float, comm_kb: float, up_kb: float = 0.0) -> dict[str, float]:
     return {
-        "R": r,
-        "R_ci95": 5.0,
+        "R_per_episode": r,
+        "R_per_episode_ci95": 5.0,
         "R_per_step": r / 200,
         "R_per_step_ci95": 0.025,
         "R_f": r / 4,
@@ -31,9 +31,9 @@ def summary(r: float, comm_kb: float, up_kb: float = 0.0) -> dict[str, float]:
         "disconnections": 100.0,
         "out_of_area": 2.0,
         "switches": 50.0,
-        "comm_up_kb": up_kb,
-        "comm_down_kb": comm_kb - up_kb,
-        "comm_kb": comm_kb,
+        "comm_up_kB": up_kb,
+        "comm_down_kB": comm_kb - up_kb,
+        "comm_overall_kB": comm_kb,
     }
 
 

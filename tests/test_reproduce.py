@@ -8,12 +8,15 @@ import shutil
 from pathlib import Path
 
 import pytest
+from PIL import Image
 
 from iamappo.artifacts import artifact_id
+from iamappo.cli import main
+from iamappo.evaluate import validate_metrics
 from iamappo.reproduce import PRESETS, STAGE_FILE, Pipeline
 
 SMOKE = PRESETS["smoke"]
-STAGES = ["teacher8", "teacher4", "student", "division", "at_ce", "at_il"]
+STAGES = ["teacher8", "teacher4", "student", "division", "at_ce", "at_il", "evaluation", "report"]
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -29,6 +32,33 @@ def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def copy(run: Path, tmp_path: Path) -> Path:
     return Path(shutil.copytree(run, tmp_path / "run"))
+
+
+def test_the_report_has_every_table_and_figure(smoke_run: Path) -> None:
+    report = smoke_run / "report"
+    text = (report / "report.md").read_text()
+    for section in ("The paper's claims", "Fig. 3", "Fig. 4a", "Table III", "Fig. 4b"):
+        assert section in text, section
+    for claim in ("RAN-MAPPO is the worst", "CE-MAPPO beats IL-MAPPO", "IA-MAPPO within 10 %"):
+        assert claim in text, claim
+    images = [
+        "fig3_returns.png",
+        "fig4a_events.png",
+        "fig4b_r_at.png",
+        "curves_teacher8.png",
+        "curves_teacher4.png",
+        "curves_student.png",
+        "curves_division.png",
+    ]
+    for name in images:
+        assert Image.open(report / name).size[0] > 300, name
+        assert f"]({name})" in text, name
+    gif = Image.open(report / "episode_IA.gif")
+    assert gif.n_frames == SMOKE.env.episode_length // 2 + 1
+    doc = json.loads((smoke_run / "evaluation" / "metrics.json").read_text())
+    validate_metrics(doc)
+    assert list(doc["methods"]) == ["RAN", "CE", "AT", "LF", "IL", "IA"]
+    assert doc["episodes"] == SMOKE.episodes
 
 
 def test_every_stage_writes_its_artifact_and_record(smoke_run: Path) -> None:
@@ -57,11 +87,11 @@ def test_a_changed_parameter_reruns_its_stage_and_what_depends_on_it(
     changed = dataclasses.replace(SMOKE, imitation=dataclasses.replace(SMOKE.imitation, lr=2e-3))
     pipeline = Pipeline(root, changed, progress=False)
     pipeline.run()
-    assert pipeline.ran == ["division", "at_il"]
+    assert pipeline.ran == ["division", "at_il", "evaluation", "report"]
     changed = dataclasses.replace(SMOKE, distill=dataclasses.replace(SMOKE.distill, epochs=3))
     pipeline = Pipeline(root, changed, progress=False)
     pipeline.run()
-    assert pipeline.ran == ["student", "division", "at_ce", "at_il"]
+    assert pipeline.ran == ["student", "division", "at_ce", "at_il", "evaluation", "report"]
 
 
 def test_an_interrupted_stage_resumes_from_its_checkpoint(smoke_run: Path, tmp_path: Path) -> None:
@@ -72,7 +102,7 @@ def test_an_interrupted_stage_resumes_from_its_checkpoint(smoke_run: Path, tmp_p
     (root / "at_ce" / "policy.safetensors").unlink()
     pipeline = Pipeline(root, SMOKE, progress=False)
     pipeline.run()
-    assert pipeline.ran == ["at_ce"]
+    assert pipeline.ran == ["at_ce"]  # same weights, so the evaluation's key is unchanged
     assert artifact_id(root / "at_ce")["weights_sha256"] == before
 
 
@@ -86,7 +116,7 @@ def test_a_stage_interrupted_under_another_configuration_starts_again(
     )
     pipeline = Pipeline(root, longer, progress=False)
     pipeline.run()
-    assert pipeline.ran == ["teacher4", "student", "division", "at_ce", "at_il"]
+    assert pipeline.ran == STAGES[1:]
     rows = (root / "teacher4" / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 15  # 2,400 env-steps of 160 each, none left from the first run
 
@@ -95,3 +125,19 @@ def test_seeds_reach_every_stage() -> None:
     seeded = SMOKE.with_seed(7)
     assert {seeded.teacher8.seed, seeded.distill.seed, seeded.imitation.seed} == {7}
     assert seeded.finetune.seed == 7
+
+
+def test_the_commands_on_a_run(smoke_run: Path, tmp_path: Path, capsys) -> None:
+    root = copy(smoke_run, tmp_path)
+    assert main(["reproduce", "--preset", "smoke", "--out", str(root)]) == 0  # all cached
+    printed = capsys.readouterr().out
+    assert "RAN-MAPPO is the worst" in printed and "report.md" in printed
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--run", str(root), "--methods", "CE", "IL", "--episodes", "4",
+                 "--out", str(out)]) == 0  # fmt: skip
+    assert list(json.loads((out / "metrics.json").read_text())["methods"]) == ["CE", "IL"]
+    gif = tmp_path / "ce.gif"
+    assert main(["render", "--run", str(root), "--method", "CE", "--out", str(gif)]) == 0
+    assert Image.open(gif).n_frames == SMOKE.env.episode_length // 2 + 1
+    assert main(["reproduce", "--preset", "fast", "--out", str(root)]) == 2
+    assert "preset='fast'" in capsys.readouterr().err

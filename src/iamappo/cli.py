@@ -147,6 +147,49 @@ def _plot(args: argparse.Namespace) -> None:
     print(f"wrote {plot_curves(runs, args.out, columns, window=args.window)}")
 
 
+def _artifacts(args: argparse.Namespace) -> Any:
+    from iamappo.methods import Artifacts
+
+    run = Path(args.run)
+    return Artifacts(run / "student", run / "division", run / "at_ce", run / "at_il")
+
+
+def _reproduce(args: argparse.Namespace) -> None:
+    from iamappo.reproduce import PRESETS, eta_minutes, reproduce
+
+    out = args.out or f"runs/{args.preset}"
+    if args.preset in PRESETS:
+        print(f"preset {args.preset}: about {eta_minutes(PRESETS[args.preset]):.0f} min on 2 cores")
+    report = reproduce(out, args.preset, seed=args.seed)
+    text = (report / "report.md").read_text()
+    claims = text.split("## The paper's claims", 1)[1].split("##", 1)[0].strip()
+    print(f"\n{claims}\n\nwrote {report / 'report.md'} (figures and GIF beside it)")
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    from iamappo.evaluate import communication_table, evaluate_methods, write
+
+    result = evaluate_methods(
+        _artifacts(args), args.methods, episodes=args.episodes, seed=args.seed, skip_missing=True
+    )
+    paths = write(result, args.out)
+    print(paths["md"].read_text())
+    print(communication_table(result))
+    for name, why in result.skipped.items():
+        print(f"skipped {name}: {why}")
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+
+
+def _render(args: argparse.Namespace) -> None:
+    from iamappo.render_method import render_method
+
+    shown = render_method(_artifacts(args), args.method, args.out, seed=args.seed)
+    state = (
+        "splits and re-unites" if shown.reunited else "splits" if shown.split else "stays united"
+    )
+    print(f"wrote {shown.gif}: {shown.method}, env {shown.env_index}, its swarm {state}")
+
+
 EVAL_KEYS = ("R", "R_ci95", "R_f", "R_a", "R_e", "collisions", "out_of_area", "formation_ok")
 
 
@@ -276,6 +319,28 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--student", required=True, help="the distillation run directory")
     tune.add_argument("--division-dir", help="the imitation run directory (--division il)")
     tune.set_defaults(func=_finetune)
+
+    repro = sub.add_parser("reproduce", help="every stage, cached and resumable, then report.md")
+    repro.add_argument("--preset", default="quick", help="quick (minutes), paper, or smoke")
+    repro.add_argument("--out", help="run directory (default runs/PRESET)")
+    repro.add_argument("--seed", type=int, default=0, help="seed of every stage")
+    repro.set_defaults(func=_reproduce)
+
+    methods = ["RAN", "CE", "AT", "LF", "IL", "IA"]
+    ev = sub.add_parser("evaluate", help="methods on the same seeded episodes: metrics + tables")
+    ev.add_argument("--run", required=True, help="a reproduce run directory (its stage dirs)")
+    ev.add_argument("--methods", nargs="+", default=methods, help="default: all six")
+    ev.add_argument("--episodes", type=int, default=600)
+    ev.add_argument("--seed", type=int, default=12345)
+    ev.add_argument("--out", required=True, help="directory for metrics.json/.csv/.md")
+    ev.set_defaults(func=_evaluate)
+
+    render = sub.add_parser("render", help="one episode of a method as a GIF")
+    render.add_argument("--run", required=True, help="a reproduce run directory")
+    render.add_argument("--method", required=True, choices=methods)
+    render.add_argument("--out", required=True, help="GIF file")
+    render.add_argument("--seed", type=int, default=0)
+    render.set_defaults(func=_render)
 
     plot = sub.add_parser("plot", help="learning curves of run directories (metrics.csv) as PNG")
     plot.add_argument("run_dirs", nargs="+", help="run directories of one stage")

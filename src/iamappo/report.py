@@ -1,8 +1,8 @@
 """``report.md`` and its figures: the paper's Table III, Fig. 3, Fig. 4a/4b and claims, measured.
 
-Inputs are per-method summaries (``{name: {"R", "R_ci95", "R_per_step", "R_per_step_ci95", the
-terms, the events, "comm_up_kb", "comm_down_kb", "comm_kb"}}``, per episode unless named per
-step) and the fine-tuning runs' ``metrics.csv``.
+Inputs are the ``methods`` of an evaluation's ``metrics.json`` (:mod:`iamappo.evaluate`: per
+method ``R_per_episode``, ``R_per_step`` and their CIs, the terms, the events and
+``comm_*_kB`` per episode) and the fine-tuning runs' ``metrics.csv``.
 """
 
 from __future__ import annotations
@@ -53,19 +53,19 @@ def check_claims(
     """
 
     def r(name: str) -> float | None:
-        return methods[name]["R"] if name in methods else None
+        return methods[name]["R_per_episode"] if name in methods else None
 
     def fmt(*names: str) -> str:
         return ", ".join(f"{n} {r(n):.1f}" for n in names if r(n) is not None)
 
     claims = []
     present = [n for n in METHODS if n in methods]
-    worst = min(present, key=lambda n: methods[n]["R"]) if present else None
+    worst = min(present, key=lambda n: methods[n]["R_per_episode"]) if present else None
     claims.append(
         Claim(
             "RAN-MAPPO is the worst on average R(t)",
             None if "RAN" not in methods else worst == "RAN",
-            ", ".join(f"{n} {methods[n]['R']:.1f}" for n in present),
+            ", ".join(f"{n} {methods[n]['R_per_episode']:.1f}" for n in present),
         )
     )
     pairs = (
@@ -78,8 +78,8 @@ def check_claims(
         claims.append(Claim(text, ok, fmt(a, b)))
     for name in ("IL", "IA"):
         if name in methods and "CE" in methods and "LF" in methods:
-            ce, lf = methods["CE"]["comm_kb"], methods["LF"]["comm_kb"]
-            kb = methods[name]["comm_kb"]
+            ce, lf = methods["CE"]["comm_overall_kB"], methods["LF"]["comm_overall_kB"]
+            kb = methods[name]["comm_overall_kB"]
             ok = kb < 0.5 * ce and kb < 0.5 * lf
             numbers = (
                 f"{name} {kb:.2f} kB = {kb / ce:.1%} of CE, {kb / lf:.1%} of LF "
@@ -141,7 +141,7 @@ def communication_markdown(methods: Mapping[str, Summary]) -> str:
     """Table III: our per-episode communication (kB) of each method beside the paper's."""
     rows = []
     for name, m in methods.items():
-        bits = Bits(m["comm_up_kb"] * BITS_PER_KB, m["comm_down_kb"] * BITS_PER_KB)
+        bits = Bits(m["comm_up_kB"] * BITS_PER_KB, m["comm_down_kB"] * BITS_PER_KB)
         paper = METHODS[name].paper_row if name in METHODS else None
         rows.append((name, paper if paper in PAPER_TABLE_III else None, bits))
     return table_iii(rows)
@@ -154,7 +154,7 @@ def methods_markdown(methods: Mapping[str, Summary]) -> str:
     lines = [head, "|---" * (3 + len(keys)) + "|"]
     for name, m in methods.items():
         cells = [
-            f"{m['R']:.1f} ± {m['R_ci95']:.1f}",
+            f"{m['R_per_episode']:.1f} ± {m['R_per_episode_ci95']:.1f}",
             f"{m['R_per_step']:.3f} ± {m['R_per_step_ci95']:.3f}",
             *(f"{m[k]:.1f}" for k in keys),
         ]

@@ -32,8 +32,21 @@ from iamappo.artifacts import artifact_id
 from iamappo.checkpoint import CheckpointError
 from iamappo.distill import DistillConfig, load_student, train_student
 from iamappo.env.config import ConfigError, FMAConfig
+from iamappo.evaluate import evaluate_methods, validate_metrics, write
 from iamappo.imitation import DIVISION_META, ImitationConfig, train_imitation
 from iamappo.mappo.config import MAPPOConfig
+from iamappo.methods import Artifacts
+from iamappo.plots import CURVES, plot_curves, stage_of
+from iamappo.render_method import render_method
+from iamappo.report import (
+    check_claims,
+    claims_markdown,
+    communication_markdown,
+    methods_markdown,
+    plot_events,
+    plot_returns,
+    r_at_trend,
+)
 from iamappo.teachers import TeacherConfig, actor_policy, train_teacher
 
 log = logging.getLogger(__name__)
@@ -176,8 +189,12 @@ def division_id(run_dir: Path) -> dict[str, Any]:
 
 
 def _identity(run_dir: Path) -> dict[str, Any]:
+    """What a downstream stage records of ``run_dir``'s output: its stage and a sha256."""
     if (run_dir / DIVISION_META).exists():
         return division_id(run_dir)
+    metrics = run_dir / "metrics.json"
+    if metrics.exists():
+        return {"stage": "evaluation", "sha256": hashlib.sha256(metrics.read_bytes()).hexdigest()}
     return {k: v for k, v in artifact_id(run_dir).items() if k != "path"}
 
 
@@ -244,6 +261,8 @@ class Pipeline:
             ("division", self._division),
             ("at_ce", lambda: self._finetune("ce")),
             ("at_il", lambda: self._finetune("il")),
+            ("evaluation", self._evaluation),
+            ("report", self._report),
         ]
         total = sum(p.seconds.get(name, 1.0) for name, _ in steps)
         dirs: dict[str, Path] = {}
@@ -306,6 +325,124 @@ class Pipeline:
                 config, self.root / "student", out, division_dir, resume, self.progress
             ),
         )
+
+    def artifacts(self) -> Artifacts:
+        r = self.root
+        return Artifacts(r / "student", r / "division", r / "at_ce", r / "at_il")
+
+    def _evaluation(self) -> Path:
+        p = self.preset
+        config = {"episodes": p.episodes, "seed": EVAL_SEED + p.teacher8.seed}
+
+        def run(out: Path, resume: bool) -> None:
+            result = evaluate_methods(self.artifacts(), episodes=p.episodes, seed=config["seed"])
+            write(result, out)
+
+        upstream = ["student", "division", "at_ce", "at_il"]
+        return self.stage("evaluation", config, upstream, run)
+
+    def _report(self) -> Path:
+        config = {"preset": self.preset.name, "gif_seed": self.preset.teacher8.seed}
+        upstream = ["evaluation"]
+        return self.stage("report", config, upstream, lambda out, _: self._write_report(out))
+
+    def _write_report(self, out: Path) -> None:
+        """report.md and its PNGs and GIF, from the evaluation and the stages' logs."""
+        out.mkdir(parents=True, exist_ok=True)
+        doc = json.loads((self.root / "evaluation" / "metrics.json").read_text())
+        validate_metrics(doc)
+        methods = doc["methods"]
+        r_at = {
+            "CE": r_at_trend(self.root / "at_ce" / "metrics.csv"),
+            "IL": r_at_trend(self.root / "at_il" / "metrics.csv"),
+        }
+        claims = check_claims(methods, r_at)
+        plot_returns(methods, out / "fig3_returns.png")
+        plot_events(methods, out / "fig4a_events.png")
+        tuned = {"AT (under CE)": self.root / "at_ce", "IA (under IL)": self.root / "at_il"}
+        plot_curves(tuned, out / "fig4b_r_at.png", ["episode/R_at", "episode/R"])
+        curves = []
+        for name in ("teacher8", "teacher4", "student", "division"):
+            png = out / f"curves_{name}.png"
+            plot_curves({name: self.root / name}, png, CURVES[stage_of(self.root / name)])
+            curves.append(f"![{name}]({png.name})")
+        gif = render_method(self.artifacts(), "IA", out / "episode_IA.gif", seed=self.seed)
+        shown = (
+            "splits and re-unites" if gif.reunited else "splits" if gif.split else "stays united"
+        )
+        text = REPORT.format(
+            preset=self.preset.name,
+            episodes=doc["episodes"],
+            seed=doc["seed"],
+            claims=claims_markdown(claims),
+            table_iii=communication_markdown(methods),
+            methods=methods_markdown(methods),
+            curves="\n".join(curves),
+            gif=gif.gif.name,
+            shown=shown,
+            env_index=gif.env_index,
+        )
+        tmp = out / ".report.md.tmp"
+        tmp.write_text(text)
+        os.replace(tmp, out / "report.md")
+
+    @property
+    def seed(self) -> int:
+        return self.preset.teacher8.seed
+
+
+EVAL_SEED = 12345
+"""Evaluation episodes use seed 12345 + the run's seed: never a training seed."""
+
+REPORT = """# IA-MAPPO reproduction — preset `{preset}`
+
+{episodes} evaluation episodes per method, the same seeded episodes for every method (seed
+{seed}), deterministic actions. R(t) is a sum of penalties (≤ 0): higher is better.
+
+## The paper's claims
+
+{claims}
+
+## Average reward (Fig. 3)
+
+![Fig. 3](fig3_returns.png)
+
+{methods}
+
+## Events (Fig. 4a)
+
+![Fig. 4a](fig4a_events.png)
+
+## Communication per episode (Table III; 1 kB = 1000 B)
+
+{table_iii}
+
+## R_at during fine-tuning (Fig. 4b)
+
+![Fig. 4b](fig4b_r_at.png)
+
+Training episodes of the AT (under CE) and IA (under IL) runs, trailing mean over 10 iterations.
+
+## Learning curves of the other stages
+
+{curves}
+
+## An IA-MAPPO episode
+
+![IA-MAPPO episode]({gif})
+
+Env {env_index} of the rendered batch; its swarm {shown}.
+"""
+
+
+def reproduce(
+    root: str | Path, preset: str = "quick", seed: int = 0, progress: bool = True
+) -> Path:
+    """Run (or resume) every stage of ``preset`` under ``root``; returns ``root/report``."""
+    if preset not in PRESETS:
+        raise ConfigError(f"preset={preset!r}: expected one of {sorted(PRESETS)}")
+    pipeline = Pipeline(root, PRESETS[preset].with_seed(seed), progress=progress)
+    return pipeline.run()["report"]
 
 
 def eta_minutes(preset: Preset) -> float:
