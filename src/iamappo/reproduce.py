@@ -271,11 +271,11 @@ class Pipeline:
             disable=not self.progress,
             desc=f"reproduce {p.name}",
             unit="s",
-            bar_format="{desc}: {percentage:3.0f}%|{bar}| stage {postfix} [{elapsed}<{remaining}]",
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]",
             position=0,
         ) as bar:
             for name, step in steps:
-                bar.set_postfix_str(name)
+                bar.set_description_str(f"reproduce {p.name}, stage {name}")
                 dirs[name] = step()
                 bar.update(p.seconds.get(name, 1.0))
         return dirs
