@@ -8,12 +8,15 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 from PIL import Image
 
 from iamappo.artifacts import artifact_id
+from iamappo.checkpoint import CheckpointError
 from iamappo.cli import main
-from iamappo.evaluate import validate_metrics
+from iamappo.evaluate import evaluate_methods, validate_metrics
 from iamappo.reproduce import PRESETS, STAGE_FILE, Pipeline
+from iamappo.shipped import artifacts_in, export_policies
 
 SMOKE = PRESETS["smoke"]
 STAGES = ["teacher8", "teacher4", "student", "division", "at_ce", "at_il", "evaluation", "report"]
@@ -141,3 +144,18 @@ def test_the_commands_on_a_run(smoke_run: Path, tmp_path: Path, capsys) -> None:
     assert Image.open(gif).n_frames == SMOKE.env.episode_length // 2 + 1
     assert main(["reproduce", "--preset", "fast", "--out", str(root)]) == 2
     assert "preset='fast'" in capsys.readouterr().err
+
+
+def test_exported_policies_evaluate_and_render_from_their_new_home(
+    smoke_run: Path, tmp_path: Path
+) -> None:
+    shipped = export_policies(smoke_run, tmp_path / "policies")
+    files = sorted(p.relative_to(shipped).as_posix() for p in shipped.rglob("*") if p.is_file())
+    assert "student/policy.safetensors" in files and "division/division.json" in files
+    assert not any("checkpoints" in f or f.endswith(".csv") for f in files)  # weights + JSON
+    result = evaluate_methods(artifacts_in(shipped), episodes=4, seed=3)
+    again = evaluate_methods(artifacts_in(smoke_run), episodes=4, seed=3)
+    for name in result.methods:  # moved artifacts are the same policies
+        assert torch.equal(result.methods[name].returns, again.methods[name].returns), name
+    with pytest.raises(CheckpointError, match="finish the run first"):
+        export_policies(tmp_path / "nowhere", tmp_path / "x")

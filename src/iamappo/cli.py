@@ -148,10 +148,11 @@ def _plot(args: argparse.Namespace) -> None:
 
 
 def _artifacts(args: argparse.Namespace) -> Any:
-    from iamappo.methods import Artifacts
+    from iamappo.shipped import artifacts_in, pretrained_artifacts
 
-    run = Path(args.run)
-    return Artifacts(run / "student", run / "division", run / "at_ce", run / "at_il")
+    if args.pretrained == bool(args.run):
+        raise ConfigError("give either --run DIR (a reproduce run) or --pretrained")
+    return pretrained_artifacts() if args.pretrained else artifacts_in(Path(args.run))
 
 
 def _reproduce(args: argparse.Namespace) -> None:
@@ -328,15 +329,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     methods = ["RAN", "CE", "AT", "LF", "IL", "IA"]
     ev = sub.add_parser("evaluate", help="methods on the same seeded episodes: metrics + tables")
-    ev.add_argument("--run", required=True, help="a reproduce run directory (its stage dirs)")
+    ev.add_argument("--run", help="a reproduce run directory (its stage dirs)")
+    ev.add_argument("--pretrained", action="store_true", help="the policies shipped in the package")
     ev.add_argument("--methods", nargs="+", default=methods, help="default: all six")
     ev.add_argument("--episodes", type=int, default=600)
     ev.add_argument("--seed", type=int, default=12345)
-    ev.add_argument("--out", required=True, help="directory for metrics.json/.csv/.md")
+    ev.add_argument("--out", default="runs/evaluate", help="directory for metrics.json/.csv/.md")
     ev.set_defaults(func=_evaluate)
 
     render = sub.add_parser("render", help="one episode of a method as a GIF")
-    render.add_argument("--run", required=True, help="a reproduce run directory")
+    render.add_argument("--run", help="a reproduce run directory")
+    render.add_argument("--pretrained", action="store_true", help="the shipped policies")
     render.add_argument("--method", required=True, choices=methods)
     render.add_argument("--out", required=True, help="GIF file")
     render.add_argument("--seed", type=int, default=0)
