@@ -134,6 +134,11 @@ def test_finetune_refuses_bad_configs(tmp_path: Path) -> None:
         finetune(config("il"), student, tmp_path / "x", None, progress=False)
     c = config("ce", w_at=0.5)
     assert FinetuneConfig.from_dict(c.to_dict()) == c
+    # a partial mappo section (the CLI's mappo.k=v) keeps the fine-tuning defaults
+    partial = FinetuneConfig.from_dict({"mappo": {"total_env_steps": 1000}})
+    assert partial.mappo.total_env_steps == 1000
+    assert not partial.mappo.learn_std and not partial.mappo.update_obs_norm
+    assert partial.mappo.init_log_std == FinetuneConfig().mappo.init_log_std
 
 
 def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
@@ -164,6 +169,9 @@ def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
     torch.testing.assert_close(actions["CE"], actions["IL"])
     assert not torch.allclose(actions["CE"], actions["AT"])
     assert not torch.allclose(actions["AT"], actions["IA"])
+    swapped = dataclasses.replace(artifacts, at_ce=at_il, at_il=at_ce)
+    with pytest.raises(CheckpointError, match="fine-tuned under division 'il', not 'ce'"):
+        build("AT", swapped)
     assert method("ia-mappo").name == "IA"
     with pytest.raises(ValueError, match="expected one of"):
         method("XX")

@@ -185,6 +185,14 @@ def test_non_finite_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkp
     assert all(torch.isfinite(v).all() for v in tree["learner"]["actor"].values())
 
 
+def test_a_reward_of_the_wrong_shape_is_refused(tmp_path: Path) -> None:
+    def per_env(terms):  # the old [B] contract
+        return terms.total
+
+    with pytest.raises(TrainingError, match=r"shape \(4,\).*\[B, N\]"):
+        train(ENV, TINY, Task(fixed_rule(8), per_env), tmp_path, meta(TINY), progress=False)
+
+
 def test_a_run_directory_is_not_overwritten_without_resume(tmp_path: Path) -> None:
     run(tmp_path)
     with pytest.raises(TrainingError, match="already holds a run"):

@@ -159,3 +159,16 @@ def test_exported_policies_evaluate_and_render_from_their_new_home(
         assert torch.equal(result.methods[name].returns, again.methods[name].returns), name
     with pytest.raises(CheckpointError, match="finish the run first"):
         export_policies(tmp_path / "nowhere", tmp_path / "x")
+
+
+def test_a_corrupt_checkpoint_is_reported_not_deleted(smoke_run: Path, tmp_path: Path) -> None:
+    root = copy(smoke_run, tmp_path)
+    (root / "at_ce" / STAGE_FILE).unlink()
+    newest = sorted((root / "at_ce" / "checkpoints").iterdir())[-1]
+    weights = newest / "tensors.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte in the tensor data
+    weights.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError):
+        Pipeline(root, SMOKE, progress=False).run()
+    assert newest.exists()  # the run is kept for the user to inspect or repair

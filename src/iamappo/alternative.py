@@ -87,7 +87,8 @@ class FinetuneConfig:
             division=str(data.get("division", base.division)),
             reward=str(data.get("reward", base.reward)),
             w_at=float(data.get("w_at", base.w_at)),
-            mappo=MAPPOConfig.from_dict(data.get("mappo", base.mappo.to_dict())),
+            # a partial mappo section overrides the fine-tuning defaults, not MAPPOConfig's
+            mappo=MAPPOConfig.from_dict({**base.mappo.to_dict(), **data.get("mappo", {})}),
         )
 
 
@@ -172,10 +173,18 @@ def load_finetuned(
     student_dir: str | Path | None = None,
     division_dir: str | Path | None = None,
     device: str = "cpu",
+    division: str | None = None,
 ) -> tuple[GaussianActor, dict[str, Any]]:
-    """(fine-tuned pi_s, its description); refuses it if it was fine-tuned from another student
-    or under another pi_f than the ones given."""
+    """(fine-tuned pi_s, its description); refuses it if it was fine-tuned from another student,
+    under another pi_f than the ones given, or under another rule than ``division``
+    (``"ce"``/``"il"``)."""
     actor, meta = load_actor(run_dir, stage=STAGE, device=device)
+    if division is not None and meta["finetune"]["division"] != division:
+        raise CheckpointError(
+            f"{Path(run_dir) / POLICY_META} was fine-tuned under division "
+            f"{meta['finetune']['division']!r}, not {division!r}: pass the run fine-tuned under "
+            f"{division!r}"
+        )
     if student_dir is not None and meta["student"] != _without_path(artifact_id(student_dir)):
         raise CheckpointError(
             f"{Path(run_dir) / POLICY_META} was fine-tuned from student {meta['student']}, not "

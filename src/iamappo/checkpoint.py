@@ -57,6 +57,11 @@ class CheckpointError(ValueError):
     """A checkpoint cannot be loaded or used; the message names the path, the problem, the fix."""
 
 
+class ConfigMismatchError(CheckpointError):
+    """A readable checkpoint was written under another configuration (or other data) than the
+    run that wants to resume it: the run must start again, the checkpoint itself is fine."""
+
+
 # ---- skeleton encoding ----
 def flatten_state(tree: Any) -> tuple[dict[str, torch.Tensor], Any]:
     """Split ``tree`` into (tensors by key, a JSON-able skeleton with placeholders for them).
@@ -337,7 +342,7 @@ def load_checkpoint(path: str | Path) -> tuple[Any, dict[str, Any], int]:
 
 # ---- compatibility ----
 def check_compatible(saved: dict[str, Any], current: dict[str, Any], what: str = "config") -> None:
-    """Raise CheckpointError listing every key where ``saved`` and ``current`` differ.
+    """Raise ConfigMismatchError listing every key where ``saved`` and ``current`` differ.
 
     Nested dicts are compared key by key (reported as ``outer.inner``); other values compare equal
     when ``==`` holds, lists and tuples alike, nan equal to nan, a bool never equal to a number.
@@ -345,7 +350,7 @@ def check_compatible(saved: dict[str, Any], current: dict[str, Any], what: str =
     diffs = _differences(saved, current, "")
     if diffs:
         lines = "\n".join(f"  {key}: saved {s}, current {c}" for key, s, c in diffs)
-        raise CheckpointError(
+        raise ConfigMismatchError(
             f"the current {what} differs from the checkpoint's:\n{lines}\n"
             f"resume with the saved {what}, or start a new run directory"
         )

@@ -158,7 +158,7 @@ def _artifacts(args: argparse.Namespace) -> Any:
 def _reproduce(args: argparse.Namespace) -> None:
     from iamappo.reproduce import PRESETS, eta_minutes, reproduce
 
-    out = args.out or f"runs/{args.preset}"
+    out = args.out or f"runs/{args.preset}" + (f"-seed{args.seed}" if args.seed else "")
     if args.preset in PRESETS:
         print(f"preset {args.preset}: about {eta_minutes(PRESETS[args.preset]):.0f} min on 2 cores")
     report = reproduce(out, args.preset, seed=args.seed)
@@ -323,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     repro = sub.add_parser("reproduce", help="every stage, cached and resumable, then report.md")
     repro.add_argument("--preset", default="quick", help="quick (minutes), paper, or smoke")
-    repro.add_argument("--out", help="run directory (default runs/PRESET)")
+    repro.add_argument("--out", help="run directory (default runs/PRESET, runs/PRESET-seedS)")
     repro.add_argument("--seed", type=int, default=0, help="seed of every stage")
     repro.set_defaults(func=_reproduce)
 

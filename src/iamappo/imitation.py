@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from iamappo.checkpoint import (
     CheckpointError,
+    ConfigMismatchError,
     check_compatible,
     latest_checkpoint,
     load_checkpoint,
@@ -271,7 +272,7 @@ def train_imitation(
         tree, meta, epoch = load_checkpoint(checkpoint)
         check_compatible(meta["run"], run_meta, what="imitation run")
         if meta.get("data_sha256") != data_sha:
-            raise CheckpointError(
+            raise ConfigMismatchError(
                 f"{checkpoint}: the demonstrations collected now differ from those it was "
                 "trained on (is the low-level policy deterministic? same torch build?): "
                 "start a new run directory"

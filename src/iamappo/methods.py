@@ -90,5 +90,6 @@ def build(name: str, artifacts: Artifacts, device: str = "cpu") -> tuple[Divisio
     else:
         tuned = artifacts.at_ce if m.policy == "at_ce" else artifacts.at_il
         under = artifacts.division if m.policy == "at_il" else None
-        actor, _ = load_finetuned(tuned, artifacts.student, under, device=device)
+        rule_name = "ce" if m.policy == "at_ce" else "il"
+        actor, _ = load_finetuned(tuned, artifacts.student, under, device, division=rule_name)
     return rule, actor_policy(actor)

@@ -21,8 +21,9 @@ from iamappo.runlog import read_csv
 
 Summary = Mapping[str, float]
 EVENTS = ("collisions", "disconnections", "out_of_area", "switches")
-PAPER_SHARE_OF_CE = {"IL": 0.341, "IA": 0.392}
-"""The paper's IL/IA communication as a fraction of CE's (Table III: 4.48/13.14, 5.15/13.14)."""
+PAPER_SHARES = {"IL": (0.341, 0.440), "IA": (0.392, 0.506)}
+"""The paper's IL/IA communication as fractions of CE's and LF's (its section V-B). SPEC's
+"well under half" is checked strictly; the paper's own IA is 50.6 % of LF."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,9 +82,10 @@ def check_claims(
             ce, lf = methods["CE"]["comm_overall_kB"], methods["LF"]["comm_overall_kB"]
             kb = methods[name]["comm_overall_kB"]
             ok = kb < 0.5 * ce and kb < 0.5 * lf
+            ce_share, lf_share = PAPER_SHARES[name]
             numbers = (
                 f"{name} {kb:.2f} kB = {kb / ce:.1%} of CE, {kb / lf:.1%} of LF "
-                f"(paper {PAPER_SHARE_OF_CE[name]:.1%} of CE)"
+                f"(paper {ce_share:.1%} of CE, {lf_share:.1%} of LF)"
             )
         else:
             ok, numbers = None, "a method is missing"
@@ -95,7 +97,7 @@ def check_claims(
             Claim(
                 f"R_at improves during fine-tuning under {run} (Fig. 4b)",
                 end > start,
-                f"first 20 % of episodes {start:.1f}, last 20 % {end:.1f}",
+                f"first 20 % of logged iterations {start:.1f}, last 20 % {end:.1f}",
             )
         )
     return claims

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from iamappo.alternative import FinetuneConfig, finetune
 from iamappo.artifacts import artifact_id
-from iamappo.checkpoint import CheckpointError
+from iamappo.checkpoint import ConfigMismatchError
 from iamappo.distill import DistillConfig, load_student, train_student
 from iamappo.env.config import ConfigError, FMAConfig
 from iamappo.evaluate import evaluate_methods, validate_metrics, write
@@ -72,7 +72,7 @@ class Preset:
     seconds: dict[str, float]
 
     def with_seed(self, seed: int) -> Preset:
-        """The preset with every stage seeded from ``seed`` (evaluation: ``10_000 + seed``)."""
+        """The preset with every stage seeded from ``seed`` (evaluation: ``EVAL_SEED + seed``)."""
         if seed < 0:
             raise ConfigError(f"seed={seed}: must be >= 0")
         return dataclasses.replace(
@@ -232,8 +232,8 @@ class Pipeline:
         if out.exists():  # interrupted: resume, unless it was started under another config
             try:
                 run(out, True)
-            except CheckpointError as err:
-                log.info("%s: cannot resume (%s), starting again", name, err)
+            except ConfigMismatchError as err:
+                log.info("%s: started under another configuration (%s), starting again", name, err)
                 shutil.rmtree(out)
                 run(out, False)
         else:

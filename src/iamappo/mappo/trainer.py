@@ -302,6 +302,11 @@ def collect(
             result = env.step(action, pattern)
             next_value = torch.zeros_like(value)
             reward = task.reward(result.reward)
+            if reward.shape != result.reward.agent.shape[:2]:
+                raise TrainingError(
+                    f"the task's reward gave shape {tuple(reward.shape)}; a RewardFn returns each "
+                    f"agent's share, shape {tuple(result.reward.agent.shape[:2])} = [B, N]"
+                )
             if learner.config.credit == "team":
                 reward = reward.sum(-1)
             if bool(result.done.any()):
