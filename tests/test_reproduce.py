@@ -15,8 +15,9 @@ from iamappo.artifacts import artifact_id
 from iamappo.checkpoint import CheckpointError
 from iamappo.cli import main
 from iamappo.evaluate import evaluate_methods, validate_metrics
+from iamappo.methods import Artifacts
 from iamappo.reproduce import PRESETS, STAGE_FILE, Pipeline
-from iamappo.shipped import artifacts_in, export_policies
+from iamappo.shipped import export_policies
 
 SMOKE = PRESETS["smoke"]
 STAGES = ["teacher8", "teacher4", "student", "division", "at_ce", "at_il", "evaluation", "report"]
@@ -153,8 +154,8 @@ def test_exported_policies_evaluate_and_render_from_their_new_home(
     files = sorted(p.relative_to(shipped).as_posix() for p in shipped.rglob("*") if p.is_file())
     assert "student/policy.safetensors" in files and "division/division.json" in files
     assert not any("checkpoints" in f or f.endswith(".csv") for f in files)  # weights + JSON
-    result = evaluate_methods(artifacts_in(shipped), episodes=4, seed=3)
-    again = evaluate_methods(artifacts_in(smoke_run), episodes=4, seed=3)
+    result = evaluate_methods(Artifacts.in_run(shipped), episodes=4, seed=3)
+    again = evaluate_methods(Artifacts.in_run(smoke_run), episodes=4, seed=3)
     for name in result.methods:  # moved artifacts are the same policies
         assert torch.equal(result.methods[name].returns, again.methods[name].returns), name
     with pytest.raises(CheckpointError, match="finish the run first"):

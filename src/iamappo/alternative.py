@@ -22,7 +22,7 @@ from iamappo.distill import load_student
 from iamappo.division import CentralRule, DivisionRule, LearnedRule
 from iamappo.env.config import ConfigError, FMAConfig
 from iamappo.env.core import RewardTerms
-from iamappo.imitation import DIVISION_FILE, load_division
+from iamappo.imitation import DIVISION_FILE, division_identity, load_division
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.trainer import RewardFn, Task, total_reward, train
 from iamappo.networks import GaussianActor
@@ -115,11 +115,7 @@ def frozen_division(
     for p in pi_f.parameters():
         p.requires_grad_(False)
     pi_f.eval()
-    return LearnedRule(pi_f), {"path": str(Path(division_dir).resolve()), **_division_id(meta)}
-
-
-def _division_id(meta: Mapping[str, Any]) -> dict[str, Any]:
-    return {"stage": "imitation", "weights_sha256": meta.get("weights_sha256")}
+    return LearnedRule(pi_f), {"path": str(Path(division_dir).resolve()), **division_identity(meta)}
 
 
 def finetune(
@@ -192,7 +188,7 @@ def load_finetuned(
         )
     if division_dir is not None:
         _, division_meta = load_division(division_dir)
-        if meta["division_policy"] != _division_id(division_meta):
+        if meta["division_policy"] != division_identity(division_meta):
             raise CheckpointError(
                 f"{Path(run_dir) / POLICY_META} was fine-tuned under pi_f "
                 f"{meta['division_policy']}, not the one in {Path(division_dir) / DIVISION_FILE}:"

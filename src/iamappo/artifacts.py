@@ -85,8 +85,8 @@ def save_actor(out_dir: str | Path, actor: GaussianActor, meta: Mapping[str, Any
     }
     text = json.dumps(document, indent=2) + "\n"  # TypeError here if meta is not JSON-able
     out.mkdir(parents=True, exist_ok=True)
-    _write_atomic(out / POLICY_FILE, weights)
-    _write_atomic(out / POLICY_META, text.encode("utf-8"))
+    write_atomic(out / POLICY_FILE, weights)
+    write_atomic(out / POLICY_META, text.encode("utf-8"))
     return out
 
 
@@ -159,7 +159,8 @@ def check_upstream(recorded: Mapping[str, Any], actual: Mapping[str, Any], what:
         )
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to a unique sibling, fsync it, rename it onto ``path``, fsync the dir."""
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
     try:
         with open(tmp, "wb") as f:

@@ -148,11 +148,12 @@ def _plot(args: argparse.Namespace) -> None:
 
 
 def _artifacts(args: argparse.Namespace) -> Any:
-    from iamappo.shipped import artifacts_in, pretrained_artifacts
+    from iamappo.methods import Artifacts
+    from iamappo.shipped import pretrained_artifacts
 
     if args.pretrained == bool(args.run):
         raise ConfigError("give either --run DIR (a reproduce run) or --pretrained")
-    return pretrained_artifacts() if args.pretrained else artifacts_in(Path(args.run))
+    return pretrained_artifacts() if args.pretrained else Artifacts.in_run(args.run)
 
 
 def _reproduce(args: argparse.Namespace) -> None:

@@ -9,6 +9,11 @@ from typing import Any, TypeVar
 C = TypeVar("C", bound="ConfigBase")
 
 
+def is_int(x: Any) -> bool:
+    """An int that is not a bool (``True`` is an int to Python, not a count to a config)."""
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
 class ConfigError(ValueError):
     """A configuration value is impossible; the message names the field and what is allowed."""
 

@@ -17,9 +17,7 @@ import dataclasses
 import io
 import json
 import math
-import os
 import time
-import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,13 +25,14 @@ from typing import Any
 import torch
 
 from iamappo import comm
-from iamappo.artifacts import artifact_id
+from iamappo.artifacts import artifact_id, write_atomic
 from iamappo.checkpoint import CheckpointError
+from iamappo.configbase import is_int
 from iamappo.distill import load_student
 from iamappo.division import DivisionRule
 from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
-from iamappo.imitation import load_division
+from iamappo.imitation import division_identity, load_division
 from iamappo.methods import METHODS, Artifacts, Method, build, method
 from iamappo.rollout import Episode, Policy, rollout
 
@@ -221,11 +220,7 @@ def artifact_identities(artifacts: Artifacts) -> dict[str, dict[str, Any] | None
             out[field] = None
         elif field == "division":
             _, meta = load_division(path)
-            out[field] = {
-                "stage": "imitation",
-                "weights_sha256": meta["weights_sha256"],
-                "path": str(Path(path).resolve()),
-            }
+            out[field] = {**division_identity(meta), "path": str(Path(path).resolve())}
         else:
             out[field] = artifact_id(path)
     return out
@@ -252,9 +247,9 @@ def write(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "metrics.json", "csv": out / "metrics.csv", "md": out / "metrics.md"}
-    _write_atomic(paths["json"], json.dumps(doc, indent=2) + "\n")
-    _write_atomic(paths["csv"], metrics_csv(doc))
-    _write_atomic(paths["md"], metrics_markdown(doc))
+    write_atomic(paths["json"], (json.dumps(doc, indent=2) + "\n").encode())
+    write_atomic(paths["csv"], metrics_csv(doc).encode())
+    write_atomic(paths["md"], metrics_markdown(doc).encode())
     return paths
 
 
@@ -295,16 +290,6 @@ def metrics_markdown(doc: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-# ---- schema ----
 def validate_metrics(doc: Any) -> None:
     """Check a loaded ``metrics.json`` against schema ``iamappo-metrics`` version 1.
 
@@ -317,12 +302,12 @@ def validate_metrics(doc: Any) -> None:
         _expect(key in doc, key, "is missing")
     _expect(doc["schema"] == SCHEMA, "schema", f"is {doc['schema']!r}, expected {SCHEMA!r}")
     _expect(
-        doc["version"] == SCHEMA_VERSION and _is_int(doc["version"]),
+        doc["version"] == SCHEMA_VERSION and is_int(doc["version"]),
         "version",
         f"is {doc['version']!r}; this code reads version {SCHEMA_VERSION}",
     )
-    _expect(_is_int(doc["episodes"]) and doc["episodes"] >= 2, "episodes", "must be an int >= 2")
-    _expect(_is_int(doc["seed"]), "seed", "must be an int")
+    _expect(is_int(doc["episodes"]) and doc["episodes"] >= 2, "episodes", "must be an int >= 2")
+    _expect(is_int(doc["seed"]), "seed", "must be an int")
     _expect(isinstance(doc["env"], dict), "env", "must be an object (FMAConfig.to_dict())")
     try:
         FMAConfig.from_dict(doc["env"])
@@ -372,10 +357,6 @@ def _validate_method(name: str, row: Any) -> None:
 def _expect(ok: bool, key: str, problem: str) -> None:
     if not ok:
         raise ValueError(f"metrics.json: {key} {problem}")
-
-
-def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
 
 
 def _is_number(x: Any) -> bool:

@@ -18,7 +18,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +26,7 @@ from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 from tqdm import tqdm
 
+from iamappo.artifacts import write_atomic
 from iamappo.checkpoint import (
     CheckpointError,
     ConfigMismatchError,
@@ -35,7 +35,7 @@ from iamappo.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from iamappo.configbase import ConfigBase
+from iamappo.configbase import ConfigBase, is_int
 from iamappo.division import (
     DivisionPolicy,
     aggregate_confidence,
@@ -85,24 +85,20 @@ class ImitationConfig(ConfigBase):
         object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
         need = self.need
         for name in ("episodes", "heldout_episodes", "epochs", "batch_size"):
-            need(_is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "an int >= 1")
+            need(is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "an int >= 1")
         for name in ("checkpoint_every", "keep_checkpoints"):
-            need(_is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "an int >= 1")
-        need(_is_int(self.seed) and self.seed >= 0, "seed", "an int >= 0")
+            need(is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "an int >= 1")
+        need(is_int(self.seed) and self.seed >= 0, "seed", "an int >= 0")
         need(
             isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0,
             "lr",
             "a finite number > 0",
         )
         need(
-            len(self.hidden_sizes) >= 1 and all(_is_int(h) and h >= 1 for h in self.hidden_sizes),
+            len(self.hidden_sizes) >= 1 and all(is_int(h) and h >= 1 for h in self.hidden_sizes),
             "hidden_sizes",
             "at least one layer, widths ints >= 1",
         )
-
-
-def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
 
 
 @dataclasses.dataclass
@@ -342,18 +338,14 @@ def save_division(out_dir: Path, pi_f: DivisionPolicy, meta: dict[str, Any]) -> 
         json.dumps(document, indent=2) + "\n"
     )  # TypeError before writing if meta is not JSON-able
     out_dir.mkdir(parents=True, exist_ok=True)
-    _write_beside(out_dir / DIVISION_FILE, weights)
-    _write_beside(out_dir / DIVISION_META, text.encode("utf-8"))
+    write_atomic(out_dir / DIVISION_FILE, weights)
+    write_atomic(out_dir / DIVISION_META, text.encode("utf-8"))
 
 
-def _write_beside(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary sibling, fsync it, and rename it onto ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def division_identity(meta: dict[str, Any]) -> dict[str, Any]:
+    """What a downstream stage records of a pi_f artifact: its stage and the sha256 of its
+    weights (``meta`` as :func:`load_division` returns it, which checked that sha256)."""
+    return {"stage": "imitation", "weights_sha256": meta["weights_sha256"]}
 
 
 def load_division(

@@ -57,6 +57,12 @@ class Artifacts:
     at_ce: Path | None = None
     at_il: Path | None = None
 
+    @classmethod
+    def in_run(cls, root: str | Path) -> Artifacts:
+        """The artifacts of a directory laid out as a reproduce run (one dir per stage)."""
+        root = Path(root)
+        return cls(root / "student", root / "division", root / "at_ce", root / "at_il")
+
 
 def method(name: str) -> Method:
     """The method called ``name`` (case-insensitive; ``IA-MAPPO`` works too)."""

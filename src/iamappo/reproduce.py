@@ -18,7 +18,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 import shutil
 import time
 from collections.abc import Callable
@@ -28,12 +27,18 @@ from typing import Any
 from tqdm import tqdm
 
 from iamappo.alternative import FinetuneConfig, finetune
-from iamappo.artifacts import artifact_id
+from iamappo.artifacts import artifact_id, write_atomic
 from iamappo.checkpoint import ConfigMismatchError
 from iamappo.distill import DistillConfig, load_student, train_student
 from iamappo.env.config import ConfigError, FMAConfig
 from iamappo.evaluate import evaluate_methods, validate_metrics, write
-from iamappo.imitation import DIVISION_META, ImitationConfig, train_imitation
+from iamappo.imitation import (
+    DIVISION_META,
+    ImitationConfig,
+    division_identity,
+    load_division,
+    train_imitation,
+)
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.methods import Artifacts
 from iamappo.plots import CURVES, plot_curves, stage_of
@@ -89,6 +94,10 @@ def _finetune_mappo(steps: int, **kw: Any) -> MAPPOConfig:
     return dataclasses.replace(FinetuneConfig().mappo, total_env_steps=steps, **kw)
 
 
+_SMOKE_TEACHER = MAPPOConfig(
+    total_env_steps=2_000, num_envs=16, rollout_steps=10, update_epochs=2, hidden_sizes=(16, 16)
+)
+
 PRESETS: dict[str, Preset] = {
     "paper": Preset(
         name="paper",
@@ -133,20 +142,8 @@ PRESETS: dict[str, Preset] = {
     "smoke": Preset(
         name="smoke",
         env=FMAConfig(episode_length=20),
-        teacher8=MAPPOConfig(
-            total_env_steps=2_000,
-            num_envs=16,
-            rollout_steps=10,
-            update_epochs=2,
-            hidden_sizes=(16, 16),
-        ),
-        teacher4=MAPPOConfig(
-            total_env_steps=2_000,
-            num_envs=16,
-            rollout_steps=10,
-            update_epochs=2,
-            hidden_sizes=(16, 16),
-        ),
+        teacher8=_SMOKE_TEACHER,
+        teacher4=_SMOKE_TEACHER,
         distill=DistillConfig(
             episodes_per_teacher=4,
             holdout_episodes=2,
@@ -182,16 +179,10 @@ def stage_key(config: dict[str, Any], upstream: dict[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def division_id(run_dir: Path) -> dict[str, Any]:
-    """Identity of the imitation stage's artifact (stage + sha256 of its weights)."""
-    meta = json.loads((run_dir / DIVISION_META).read_text())
-    return {"stage": "imitation", "weights_sha256": meta["weights_sha256"]}
-
-
 def _identity(run_dir: Path) -> dict[str, Any]:
     """What a downstream stage records of ``run_dir``'s output: its stage and a sha256."""
     if (run_dir / DIVISION_META).exists():
-        return division_id(run_dir)
+        return division_identity(load_division(run_dir)[1])
     metrics = run_dir / "metrics.json"
     if metrics.exists():
         return {"stage": "evaluation", "sha256": hashlib.sha256(metrics.read_bytes()).hexdigest()}
@@ -245,9 +236,7 @@ class Pipeline:
             "upstream": ids,
             "seconds": time.perf_counter() - start,
         }
-        tmp = out / f".{STAGE_FILE}.tmp"
-        tmp.write_text(json.dumps(document, indent=2) + "\n")
-        os.replace(tmp, record)
+        write_atomic(record, (json.dumps(document, indent=2) + "\n").encode())
         self.ran.append(name)
         return out
 
@@ -326,16 +315,14 @@ class Pipeline:
             ),
         )
 
-    def artifacts(self) -> Artifacts:
-        r = self.root
-        return Artifacts(r / "student", r / "division", r / "at_ce", r / "at_il")
-
     def _evaluation(self) -> Path:
         p = self.preset
         config = {"episodes": p.episodes, "seed": EVAL_SEED + p.teacher8.seed}
 
         def run(out: Path, resume: bool) -> None:
-            result = evaluate_methods(self.artifacts(), episodes=p.episodes, seed=config["seed"])
+            result = evaluate_methods(
+                Artifacts.in_run(self.root), episodes=p.episodes, seed=config["seed"]
+            )
             write(result, out)
 
         upstream = ["student", "division", "at_ce", "at_il"]
@@ -366,7 +353,9 @@ class Pipeline:
             png = out / f"curves_{name}.png"
             plot_curves({name: self.root / name}, png, CURVES[stage_of(self.root / name)])
             curves.append(f"![{name}]({png.name})")
-        gif = render_method(self.artifacts(), "IA", out / "episode_IA.gif", seed=self.seed)
+        gif = render_method(
+            Artifacts.in_run(self.root), "IA", out / "episode_IA.gif", seed=self.seed
+        )
         shown = (
             "splits and re-unites" if gif.reunited else "splits" if gif.split else "stays united"
         )
@@ -382,9 +371,7 @@ class Pipeline:
             shown=shown,
             env_index=gif.env_index,
         )
-        tmp = out / ".report.md.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, out / "report.md")
+        write_atomic(out / "report.md", text.encode())
 
     @property
     def seed(self) -> int:

@@ -30,11 +30,6 @@ def policies_dir() -> Path:
     return Path(str(resources.files("iamappo") / "policies"))
 
 
-def artifacts_in(root: Path) -> Artifacts:
-    """:class:`Artifacts` of a directory laid out as a reproduce run (one dir per stage)."""
-    return Artifacts(root / "student", root / "division", root / "at_ce", root / "at_il")
-
-
 def pretrained_artifacts() -> Artifacts:
     """The shipped policies, for ``methods.build`` / ``evaluate_methods`` / ``render_method``."""
     root = policies_dir()
@@ -49,7 +44,7 @@ def pretrained_artifacts() -> Artifacts:
             f"{root} lacks {missing}: this installation ships no pretrained policies; "
             "run `iamappo reproduce --preset paper` and use --run instead"
         )
-    return artifacts_in(root)
+    return Artifacts.in_run(root)
 
 
 def export_policies(run_dir: str | Path, dest: str | Path | None = None) -> Path:
