@@ -1,0 +1,64 @@
+"""Where pi_f disagrees with the central rule: agreement binned by beta_i.
+
+beta_i is the distance from agent i's current group centre to the pursuer, which the central
+rule compares with 2.8 m. CE-MAPPO episodes (central rule decides, pi_s acts), closed loop.
+
+    python benchmarks/division_agreement.py --pretrained --episodes 200 --seed 777
+    python benchmarks/division_agreement.py --run runs/paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+
+import torch
+
+from iamappo.distill import load_student
+from iamappo.division import (
+    LearnedRule,
+    aggregate_confidence,
+    central_confidence,
+    pattern_from_confidence,
+)
+from iamappo.env import FMAConfig, FMAEnv
+from iamappo.imitation import load_division
+from iamappo.methods import Artifacts
+from iamappo.shipped import pretrained_artifacts
+from iamappo.teachers import actor_policy
+
+EDGES = (0.0, 1.0, 2.0, 2.5, 2.7, 2.9, 3.1, 3.5, 5.0, float("inf"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", help="a reproduce run directory")
+    parser.add_argument("--pretrained", action="store_true", help="the shipped policies")
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=777)
+    args = parser.parse_args()
+    art = pretrained_artifacts() if args.pretrained else Artifacts.in_run(args.run)
+    student, meta = load_student(art.student)
+    pi_f, _ = load_division(art.division)
+    learned, policy = LearnedRule(pi_f), actor_policy(student)
+    env = FMAEnv(FMAConfig.from_dict(meta["env"]), num_envs=args.episodes, seed=args.seed)
+    beta, agree = [], []
+    with torch.no_grad():
+        for _ in range(env.config.episode_length):
+            central = pattern_from_confidence(env.tables, central_confidence(env.tables, env.state))
+            phi = aggregate_confidence(learned.confidence(env), env.obs.neighbours)
+            agree.append(pattern_from_confidence(env.tables, phi) == central)
+            centre = env.tables.group_centre(env.state.p, env.state.pattern)
+            beta.append(torch.linalg.vector_norm(centre - env.state.p_e.unsqueeze(-2), dim=-1))
+            env.step(policy(env, central), central)
+    beta, agree = torch.stack(beta).flatten(), torch.stack(agree).flatten().float()
+    print(f"overall agreement {agree.mean():.3f} over {agree.numel()} agent-steps")
+    print("| beta_i (m) | share of agent-steps | agreement |\n|---|---:|---:|")
+    for lo, hi in itertools.pairwise(EDGES):
+        band = (beta >= lo) & (beta < hi)
+        share, ok = band.float().mean(), agree[band].mean() if band.any() else float("nan")
+        print(f"| [{lo}, {hi}) | {share:.1%} | {ok:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
