@@ -166,13 +166,34 @@ def test_learned_rule_aggregates_over_real_neighbour_sets_and_reshapes() -> None
 def test_division_features_are_o_i_its_mask_and_the_current_pattern() -> None:
     env = FMAEnv(num_envs=1)
     place(env, CLUSTERS[None], torch.tensor([[5.0, 5.0]]), torch.tensor([[8] * 4 + [4] * 4]))
-    h = division_features(env)
-    assert h.shape == (1, 8, division_feature_dim(8, 2)) == (1, 8, 43)
+    h = division_features(env, "o")
+    assert h.shape == (1, 8, division_feature_dim(8, 2, "o")) == (1, 8, 43)
     torch.testing.assert_close(h[..., :34], env.obs.local)
     # agent 0 hears 1 and 2 (slots 0 and 1 of the 7 others)
     assert h[0, 0, 34:41].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     # one-hot of each agent's current pattern over C = (8, 4)
     assert h[0, :, 41:].tolist() == [[1.0, 0.0]] * 4 + [[0.0, 1.0]] * 4
+
+
+def test_o_rule_features_apply_the_central_rule_to_what_each_agent_hears() -> None:
+    env = FMAEnv(num_envs=1)
+    # agents 0-3 hold F8 (group: all 8), 4-7 hold F4 (group {4, 5, 6, 7}); pursuer near 4-7
+    p_e = torch.tensor([[-5.0, 2.5]])
+    place(env, CLUSTERS[None], p_e, torch.tensor([[8] * 4 + [4] * 4]))
+    h = division_features(env, "o+rule")
+    assert h.shape == (1, 8, division_feature_dim(8, 2, "o+rule")) == (1, 8, 47)
+    torch.testing.assert_close(h[..., :43], division_features(env, "o"))
+    extra = h[0, :, 43:]  # (beta estimate, share of the group heard, instruction F8, F4)
+    # agent 0 hears 1 and 2 of its 8: centre (0.5, 0), 6.04 m from the pursuer -> F8
+    torch.testing.assert_close(extra[0], torch.tensor([math.sqrt(5.5**2 + 2.5**2), 3 / 8, 1, 0]))
+    # agent 3 hears nobody: its own position (10, 0) stands for the centre
+    torch.testing.assert_close(extra[3], torch.tensor([math.hypot(15.0, 2.5), 1 / 8, 1, 0]))
+    # agents 4-7 hear their whole group: centre (-5, 0.75), 1.75 m away -> F4, as the rule says
+    for i in range(4, 8):
+        torch.testing.assert_close(extra[i], torch.tensor([1.75, 1.0, 0.0, 1.0]))
+    torch.testing.assert_close(extra[4:, 2:], central_confidence(env.tables, env.state)[0, 4:])
+    with pytest.raises(ValueError, match=r"features must be one of \('o', 'o\+rule'\)"):
+        division_features(env, "beta")
 
 
 def test_learned_rule_refuses_non_finite_or_misshapen_input() -> None:
@@ -193,7 +214,7 @@ def test_learned_rule_refuses_non_finite_or_misshapen_input() -> None:
     )
     small = FMAEnv(four, num_envs=1)
     with pytest.raises(ValueError, match=r"43 features but this env gives 22 \(N=4, K=1\)"):
-        LearnedRule(DivisionPolicy(43, 2, (8,)))(small)
+        LearnedRule(DivisionPolicy(43, 2, (8,), "o"))(small)
 
 
 # ---- the leader-follower rule ----
@@ -293,7 +314,12 @@ def test_rollout_records_the_bits_of_each_decision() -> None:
     assert ce.communication.up.tolist() == [12 * 576.0] * 3
     assert ce.communication.down.tolist() == [12 * 8.0] * 3
     torch.manual_seed(0)
-    il = rollout(env, heuristic_policy, LearnedRule(DivisionPolicy(43, 2, (8,))), seed=1)
+    il = rollout(
+        env,
+        heuristic_policy,
+        LearnedRule(DivisionPolicy(division_feature_dim(8, 2), 2, (8,))),
+        seed=1,
+    )
     # the decision of step t hears the neighbour sets left by step t - 1 (at t = 0: the reset's)
     env.reset(1)
     first = env.obs.neighbours.sum((-1, -2))
@@ -309,7 +335,7 @@ def test_make_rule_names() -> None:
     assert make_rule("ran") is make_rule("Random") is random_rule
     lf = make_rule("lf")
     assert isinstance(lf, LeaderFollowerRule) and lf is not make_rule("leader")
-    assert isinstance(make_rule(DivisionPolicy(43, 2, (8,))), LearnedRule)
+    assert isinstance(make_rule(DivisionPolicy(division_feature_dim(8, 2), 2, (8,))), LearnedRule)
     assert isinstance(make_rule(lambda env: env.state.pattern), FunctionRule)
     assert make_rule(lf) is lf
     env = FMAEnv(num_envs=1)

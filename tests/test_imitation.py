@@ -56,7 +56,7 @@ def easy_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_demonstrations_hold_the_central_rules_instructions() -> None:
     demos = collect_demonstrations(EASY, heuristic_policy, episodes=4, seed=2)
-    assert demos.h.shape == (10, 4, 8, 43) and demos.z.shape == (10, 4, 8, 2)
+    assert demos.h.shape == (10, 4, 8, 47) and demos.z.shape == (10, 4, 8, 2)
     assert bool((demos.z.sum(-1) == 1).all())  # one-hot
     # the first step is the reset state under seed 2
     env = FMAEnv(EASY, num_envs=4, seed=2)
@@ -78,7 +78,7 @@ def test_agreement_report_on_hand_built_demonstrations() -> None:
     tables = Tables(FMAConfig())
     # one step, one env: agents 0-3 in a 0.3 m square (they hear each other), 4-7 far apart
     p = torch.tensor([[0, 0], [0.3, 0], [0, 0.3], [0.3, 0.3], [5, 0], [9, 0], [13, 0], [17, 0.0]])
-    h = torch.zeros(1, 1, 8, 43)
+    h = torch.zeros(1, 1, 8, division_feature_dim(8, 2))
     h[..., :2] = p
     neighbours = torch.cdist(p, p) < 2.0
     neighbours.fill_diagonal_(False)
@@ -149,11 +149,22 @@ def test_bad_configs_name_the_field() -> None:
         ("lr", math.nan),
         ("hidden_sizes", ()),
         ("checkpoint_every", 0),
+        ("features", "beta"),
     ):
         with pytest.raises(ConfigError, match=rf"ImitationConfig\.{field}="):
             ImitationConfig(**{field: value})
     with pytest.raises(ConfigError, match="valid fields are"):
         ImitationConfig.from_dict({"epoch": 3})
+
+
+def test_the_paper_literal_feature_set_round_trips(tmp_path: Path) -> None:
+    config = ImitationConfig(episodes=4, heldout_episodes=2, epochs=1, features="o")
+    run = train_imitation(config, EASY, heuristic_policy, tmp_path, UPSTREAM, progress=False)
+    pi_f, meta = load_division(run)
+    assert pi_f.features == meta["architecture"]["features"] == "o"
+    assert pi_f.in_dim == division_feature_dim(8, 2, "o") == 43
+    env = FMAEnv(EASY, num_envs=2, seed=9)
+    assert LearnedRule(pi_f)(env).shape == (2, 8)
 
 
 TINY = ImitationConfig(episodes=8, heldout_episodes=4, epochs=4, batch_size=64, checkpoint_every=1)

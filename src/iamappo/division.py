@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from iamappo import comm
-from iamappo.env.core import FMAState, Tables
+from iamappo.env.core import FMAState, Tables, off_diagonal
 from iamappo.networks import MLP, RunningMeanStd
 
 if TYPE_CHECKING:
@@ -70,6 +70,11 @@ def central_confidence(tables: Tables, state: FMAState) -> torch.Tensor:
     beta = torch.linalg.vector_norm(
         tables.group_centre(state.p, state.pattern) - state.p_e.unsqueeze(-2), dim=-1
     )
+    return instruction_from_beta(tables, beta)
+
+
+def instruction_from_beta(tables: Tables, beta: torch.Tensor) -> torch.Tensor:
+    """One-hot ``[..., K]``: z^c = 1 iff delta_min^c <= beta < delta_max^c, for ``beta [...]``."""
     beta = beta.unsqueeze(-1)
     return ((tables.interval_lo <= beta) & (beta < tables.interval_hi)).float()
 
@@ -202,24 +207,66 @@ class FunctionRule(DivisionRule):
 
 
 # ---- the decentralised rule pi_f ----
-def division_features(env: FMAEnv) -> torch.Tensor:
-    """pi_f's input h_i ``[B, N, 6 + 5(N-1) + K]`` for the env's current state: o_i
-    (``obs.local``), its slot mask as 0/1, and a one-hot of the pattern agent i holds now.
+FEATURE_SETS = ("o", "o+rule")
+"""pi_f's input sets: ``"o"`` is o_i, its slot mask and the current pattern (the paper's h_i = o_i);
+``"o+rule"`` (the default) adds K + 2 numbers computed from those: the central rule applied to
+what agent i hears (see :func:`local_beta`)."""
 
-    The mask tells a neighbour at zero from an empty slot; the pattern is agent i's own: the
-    central rule it imitates measures beta_i from the centre of i's *current* group.
+
+def _check_features(features: str) -> None:
+    if features not in FEATURE_SETS:
+        raise ValueError(f"features must be one of {FEATURE_SETS}, got {features!r}")
+
+
+def local_beta(env: FMAEnv) -> torch.Tensor:
+    """``[B, N, 2]``: agent i's own estimate of the central rule's beta_i, from o_i alone.
+
+    Column 0 is the distance (m) from the centre of the members of i's current group that i hears
+    (itself included) to the pursuer; column 1 is the share of its group that it hears. Both come
+    from ``obs.local`` (own position, sensed pursuer, neighbours' positions), its slot mask and the
+    fixed teammate matrix, so no message is added. When i hears its whole group the estimate is
+    beta_i exactly.
     """
+    obs, tables, n = env.obs, env.tables, env.config.num_agents
+    rows = torch.arange(n, device=obs.local.device)
+    member = tables.team_weights[tables.pattern_index(env.state.pattern), rows] > 0  # [B, N, N]
+    heard = off_diagonal(member) & obs.local_mask  # [B, N, N-1]
+    slots = obs.local[..., 6:].unflatten(-1, (n - 1, 4))[..., :2]  # neighbours' positions
+    dtype = obs.local.dtype
+    count = 1 + heard.sum(-1, keepdim=True).to(dtype)
+    centre = (obs.local[..., :2] + (slots * heard.unsqueeze(-1).to(dtype)).sum(-2)) / count
+    beta = torch.linalg.vector_norm(centre - obs.local[..., 4:6], dim=-1, keepdim=True)
+    return torch.cat([beta, count / member.sum(-1, keepdim=True).to(dtype)], dim=-1)
+
+
+def division_features(env: FMAEnv, features: str = "o+rule") -> torch.Tensor:
+    """pi_f's input h_i ``[B, N, division_feature_dim(N, K, features)]`` for the env's state.
+
+    ``"o"``: o_i (``obs.local``), its slot mask as 0/1, and a one-hot of the pattern agent i holds
+    now. The mask tells a neighbour at zero from an empty slot; the pattern is agent i's own: the
+    central rule it imitates measures beta_i from the centre of i's *current* group.
+    ``"o+rule"``: the same, then :func:`local_beta` (the estimate of beta_i and the share of the
+    group heard), then the one-hot instruction of the central rule at that estimate. The MLP
+    learns when to trust it: it is exact when agent i hears its whole group.
+    """
+    _check_features(features)
     obs = env.obs
     current = torch.nn.functional.one_hot(
         env.tables.pattern_index(env.state.pattern), env.config.num_formations
     )
     dtype = obs.local.dtype
-    return torch.cat([obs.local, obs.local_mask.to(dtype), current.to(dtype)], dim=-1)
+    parts = [obs.local, obs.local_mask.to(dtype), current.to(dtype)]
+    if features == "o+rule":
+        estimate = local_beta(env)
+        parts += [estimate, instruction_from_beta(env.tables, estimate[..., 0])]
+    return torch.cat(parts, dim=-1)
 
 
-def division_feature_dim(num_agents: int, num_formations: int) -> int:
-    """Width of :func:`division_features` for N agents and K formations."""
-    return 6 + 5 * (num_agents - 1) + num_formations
+def division_feature_dim(num_agents: int, num_formations: int, features: str = "o+rule") -> int:
+    """Width of :func:`division_features` for N agents, K formations and a feature set."""
+    _check_features(features)
+    extra = num_formations + 2 if features == "o+rule" else 0
+    return 6 + 5 * (num_agents - 1) + num_formations + extra
 
 
 def aggregate_confidence(z: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
@@ -238,14 +285,23 @@ def aggregate_confidence(z: torch.Tensor, neighbours: torch.Tensor) -> torch.Ten
 class DivisionPolicy(nn.Module):
     """pi_f: ``forward(h [..., in_dim]) -> hat z [..., K]``, one confidence per formation.
 
-    An MLP on h_i (:func:`division_features`), shared by all agents, with the inputs normalised
-    by running statistics ``obs_norm`` (fitted by the imitation stage). Trained by imitation to
-    regress the central rule's one-hot instruction, so outputs are unbounded reals near {0, 1}.
+    An MLP on h_i (:func:`division_features` of the set ``features``), shared by all agents, with
+    the inputs normalised by running statistics ``obs_norm`` (fitted by the imitation stage).
+    Trained by imitation to regress the central rule's one-hot instruction, so outputs are
+    unbounded reals near {0, 1}.
     """
 
-    def __init__(self, in_dim: int, num_formations: int, hidden: Sequence[int]) -> None:
+    def __init__(
+        self,
+        in_dim: int,
+        num_formations: int,
+        hidden: Sequence[int],
+        features: str = "o+rule",
+    ) -> None:
         super().__init__()
+        _check_features(features)
         self.in_dim, self.num_formations, self.hidden = in_dim, num_formations, tuple(hidden)
+        self.features = features
         self.obs_norm = RunningMeanStd((in_dim,))
         self.net = MLP(in_dim, hidden, num_formations, out_gain=0.01)
 
@@ -269,7 +325,7 @@ class LearnedRule(DivisionRule):
 
     def confidence(self, env: FMAEnv) -> torch.Tensor:
         """hat z ``[B, N, K]`` of every agent for the env's current observation."""
-        h = division_features(env)
+        h = division_features(env, self.policy.features)
         if h.shape[-1] != self.policy.in_dim:
             raise ValueError(
                 f"pi_f takes h_i of {self.policy.in_dim} features but this env gives "

@@ -1,7 +1,7 @@
 """Stage 3, policy imitation (IL): the decentralised division policy pi_f learns the central rule.
 
 Data: run CE-MAPPO (the central rule pi_f* decides, the low-level policy pi_s acts) and store, for
-every agent-step, h_i = o_i (what agent i hears, :func:`~iamappo.division.division_features`) and
+every agent-step, h_i (what agent i hears, :func:`~iamappo.division.division_features`) and
 the central rule's one-hot instruction z_i (eq. (central control)). Training: minimise the MSE
 between pi_f(h_i) and z_i over minibatches (paper: L(theta_f) = sum_t sum_i ||pi_f(h_i) - z_i||,
 named an MSE loss). Reports on held-out CE-MAPPO episodes: how often the pattern pi_f's agents
@@ -37,6 +37,7 @@ from iamappo.checkpoint import (
 )
 from iamappo.configbase import ConfigBase, is_int
 from iamappo.division import (
+    FEATURE_SETS,
     DivisionPolicy,
     aggregate_confidence,
     central_confidence,
@@ -72,6 +73,10 @@ class ImitationConfig(ConfigBase):
     """Adam learning rate."""
     hidden_sizes: tuple[int, ...] = (64, 64)
     """Hidden widths of pi_f's MLP."""
+    features: str = "o+rule"
+    """pi_f's input set (:data:`~iamappo.division.FEATURE_SETS`): ``"o"`` is o_i with its slot mask
+    and current pattern (the paper's h_i = o_i); ``"o+rule"`` adds the central rule applied to what
+    agent i hears."""
     seed: int = 0
     """Seed of the training episodes (held-out: seed + 1), pi_f's init and the minibatch order."""
     device: str = "cpu"
@@ -89,6 +94,7 @@ class ImitationConfig(ConfigBase):
         for name in ("checkpoint_every", "keep_checkpoints"):
             need(is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "an int >= 1")
         need(is_int(self.seed) and self.seed >= 0, "seed", "an int >= 0")
+        need(self.features in FEATURE_SETS, "features", f"one of {FEATURE_SETS}")
         need(
             isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0,
             "lr",
@@ -118,18 +124,24 @@ class Demonstrations:
 
 
 def collect_demonstrations(
-    env_config: FMAConfig, policy: Policy, episodes: int, seed: int, device: str = "cpu"
+    env_config: FMAConfig,
+    policy: Policy,
+    episodes: int,
+    seed: int,
+    device: str = "cpu",
+    features: str = "o+rule",
 ) -> Demonstrations:
     """Run ``episodes`` CE-MAPPO episodes in one batch: pi_f* decides, ``policy`` acts.
 
-    At every step, before acting, each agent's (h_i, z_i) and the neighbour sets are stored.
+    At every step, before acting, each agent's (h_i, z_i) and the neighbour sets are stored;
+    h_i is :func:`~iamappo.division.division_features` of the set ``features``.
     """
     env = FMAEnv(env_config, num_envs=episodes, device=device, seed=seed)
     h, z, neighbours = [], [], []
     with torch.no_grad():
         for _ in range(env_config.episode_length):
             instruction = central_confidence(env.tables, env.state)
-            h.append(division_features(env))
+            h.append(division_features(env, features))
             z.append(instruction)
             neighbours.append(env.obs.neighbours)
             pattern = pattern_from_confidence(env.tables, instruction)
@@ -205,7 +217,7 @@ def evaluate_division(
     device: str = "cpu",
 ) -> dict[str, float]:
     """:func:`agreement_report` on ``episodes`` fresh seeded CE-MAPPO episodes."""
-    demos = collect_demonstrations(env_config, policy, episodes, seed, device)
+    demos = collect_demonstrations(env_config, policy, episodes, seed, device, pi_f.features)
     return agreement_report(pi_f, demos, Tables(env_config, device))
 
 
@@ -247,18 +259,21 @@ def train_imitation(
     tables = Tables(env_config, dev)
 
     # collect (h_i, z_i) under CE-MAPPO
-    demos = collect_demonstrations(env_config, policy, config.episodes, config.seed, config.device)
+    demos = collect_demonstrations(
+        env_config, policy, config.episodes, config.seed, config.device, config.features
+    )
     heldout = collect_demonstrations(
-        env_config, policy, config.heldout_episodes, config.seed + 1, config.device
+        env_config, policy, config.heldout_episodes, config.seed + 1, config.device, config.features
     )
     data_sha = hashlib.sha256((demos.digest() + heldout.digest()).encode()).hexdigest()
     h, z = demos.h.flatten(0, 2), demos.z.flatten(0, 2)  # [M, F], [M, K]
 
     torch.manual_seed(config.seed)
     pi_f = DivisionPolicy(
-        division_feature_dim(env_config.num_agents, env_config.num_formations),
+        division_feature_dim(env_config.num_agents, env_config.num_formations, config.features),
         env_config.num_formations,
         config.hidden_sizes,
+        config.features,
     ).to(dev)
     pi_f.obs_norm.update(h)
     optim = torch.optim.Adam(pi_f.parameters(), lr=config.lr)
@@ -328,6 +343,7 @@ def save_division(out_dir: Path, pi_f: DivisionPolicy, meta: dict[str, Any]) -> 
         "in_dim": pi_f.in_dim,
         "num_formations": pi_f.num_formations,
         "hidden_sizes": list(pi_f.hidden),
+        "features": pi_f.features,
     }
     document = {
         **meta,
@@ -392,9 +408,11 @@ def load_division(
             )
     arch = meta.get("architecture", {})
     try:
-        pi_f = DivisionPolicy(arch["in_dim"], arch["num_formations"], arch["hidden_sizes"])
+        pi_f = DivisionPolicy(
+            arch["in_dim"], arch["num_formations"], arch["hidden_sizes"], arch["features"]
+        )
         pi_f.load_state_dict(weights)
-    except (KeyError, TypeError, RuntimeError) as err:
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
         raise CheckpointError(
             f"{json_path}: its architecture does not match {DIVISION_FILE} ({err}): re-run "
             "the imitation stage"
