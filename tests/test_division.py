@@ -196,6 +196,19 @@ def test_o_rule_features_apply_the_central_rule_to_what_each_agent_hears() -> No
         division_features(env, "beta")
 
 
+def test_o_rule_features_leave_out_heard_agents_of_another_group() -> None:
+    env = FMAEnv(num_envs=1)
+    far = [[-10.0, 10.0], [-10.0, 0.0], [-10.0, -10.0]]
+    # agent 4 (F4, group {4..7}) hears 3 (group {0..3}), 5 and 6; 7 is out of range
+    p = torch.tensor([*far, [-0.5, 0.0], [0.0, 0.0], [0.5, 0.0], [0.0, 0.6], [10.0, 10.0]])
+    place(env, p[None], torch.tensor([[2.0, 0.0]]), torch.full((1, 8), 4))
+    assert env.obs.neighbours[0, 4].tolist() == [False] * 3 + [True, False, True, True, False]
+    extra = division_features(env, "o+rule")[0, 4, 43:]
+    # centre of {4, 5, 6}: (1/6, 0.2); agent 3 is heard but is not a teammate
+    beta = math.hypot(2.0 - 1.0 / 6.0, 0.2)
+    torch.testing.assert_close(extra, torch.tensor([beta, 3 / 4, 0.0, 1.0]))
+
+
 def test_learned_rule_refuses_non_finite_or_misshapen_input() -> None:
     env = FMAEnv(num_envs=1)
     p = CLUSTERS.clone()

@@ -208,9 +208,9 @@ class FunctionRule(DivisionRule):
 
 # ---- the decentralised rule pi_f ----
 FEATURE_SETS = ("o", "o+rule")
-"""pi_f's input sets: ``"o"`` is o_i, its slot mask and the current pattern (the paper's h_i = o_i);
-``"o+rule"`` (the default) adds K + 2 numbers computed from those: the central rule applied to
-what agent i hears (see :func:`local_beta`)."""
+"""pi_f's input sets: ``"o"`` is o_i, its slot mask and the current pattern (closest to the paper's
+h_i = o_i); ``"o+rule"`` (the default) adds K + 2 numbers computed from those: the central rule
+applied to what agent i hears (see :func:`local_beta`)."""
 
 
 def _check_features(features: str) -> None:
@@ -225,7 +225,7 @@ def local_beta(env: FMAEnv) -> torch.Tensor:
     (itself included) to the pursuer; column 1 is the share of its group that it hears. Both come
     from ``obs.local`` (own position, sensed pursuer, neighbours' positions), its slot mask and the
     fixed teammate matrix, so no message is added. When i hears its whole group the estimate is
-    beta_i exactly.
+    beta_i (up to float rounding).
     """
     obs, tables, n = env.obs, env.tables, env.config.num_agents
     rows = torch.arange(n, device=obs.local.device)

@@ -75,8 +75,8 @@ class ImitationConfig(ConfigBase):
     """Hidden widths of pi_f's MLP."""
     features: str = "o+rule"
     """pi_f's input set (:data:`~iamappo.division.FEATURE_SETS`): ``"o"`` is o_i with its slot mask
-    and current pattern (the paper's h_i = o_i); ``"o+rule"`` adds the central rule applied to what
-    agent i hears."""
+    and current pattern (closest to the paper's h_i = o_i); ``"o+rule"`` adds the central rule
+    applied to what agent i hears."""
     seed: int = 0
     """Seed of the training episodes (held-out: seed + 1), pi_f's init and the minibatch order."""
     device: str = "cpu"
@@ -407,7 +407,19 @@ def load_division(
                 "the student it records"
             )
     arch = meta.get("architecture", {})
+    if arch.get("features") not in FEATURE_SETS:
+        raise CheckpointError(
+            f"{json_path}: its architecture records no input feature set of {FEATURE_SETS} "
+            f"(got {arch.get('features')!r}; made by an older iamappo?): re-run the imitation stage"
+        )
     try:
+        want = division_feature_dim(
+            meta["env"]["num_agents"], arch["num_formations"], arch["features"]
+        )
+        if arch["in_dim"] != want:
+            raise ValueError(
+                f"in_dim {arch['in_dim']} but features {arch['features']!r} give {want} values"
+            )
         pi_f = DivisionPolicy(
             arch["in_dim"], arch["num_formations"], arch["hidden_sizes"], arch["features"]
         )
