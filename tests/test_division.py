@@ -226,8 +226,10 @@ def test_learned_rule_refuses_non_finite_or_misshapen_input() -> None:
         initial_formation=4,
     )
     small = FMAEnv(four, num_envs=1)
-    with pytest.raises(ValueError, match=r"43 features but this env gives 22 \(N=4, K=1\)"):
+    with pytest.raises(ValueError, match=r"43 features but this env gives 22 \(N=4, K=1, feat"):
         LearnedRule(DivisionPolicy(43, 2, (8,), "o"))(small)
+    with pytest.raises(ValueError, match=r"47 features but this env gives 43 .*features='o'"):
+        LearnedRule(DivisionPolicy(47, 2, (8,), "o"))(env)
 
 
 # ---- the leader-follower rule ----

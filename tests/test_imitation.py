@@ -139,17 +139,14 @@ def test_a_mismatched_upstream_or_damaged_artifact_is_refused(easy_run: Path, tm
         load_division(damaged)
     with pytest.raises(CheckpointError, match="run the imitation stage"):
         load_division(tmp_path / "nothing")
-    for name, change in (("no_features", None), ("wrong_dim", "o")):
+    for name, features in (("no_features", None), ("unknown", "beta")):
         bad = tmp_path / name
         bad.mkdir()
         (bad / "division.safetensors").write_bytes((easy_run / "division.safetensors").read_bytes())
         meta = json.loads((easy_run / "division.json").read_text())
-        if change is None:
-            del meta["architecture"]["features"]
-        else:
-            meta["architecture"]["features"] = change
+        meta["architecture"]["features"] = features
         (bad / "division.json").write_text(json.dumps(meta))
-        with pytest.raises(CheckpointError, match=r"division\.json.*re-run the imitation stage"):
+        with pytest.raises(CheckpointError, match=r"division\.json.*feature set.*re-run the imit"):
             load_division(bad)
 
 

@@ -329,8 +329,9 @@ class LearnedRule(DivisionRule):
         if h.shape[-1] != self.policy.in_dim:
             raise ValueError(
                 f"pi_f takes h_i of {self.policy.in_dim} features but this env gives "
-                f"{h.shape[-1]} (N={env.config.num_agents}, K={env.config.num_formations}); "
-                "use a policy imitated for this N and C"
+                f"{h.shape[-1]} (N={env.config.num_agents}, K={env.config.num_formations}, "
+                f"features={self.policy.features!r}); use a policy imitated for this N, C and "
+                "feature set"
             )
         if not bool(torch.isfinite(h).all()):
             raise ValueError("env.obs.local (pi_f's input h_i) contains NaN or inf")

@@ -413,13 +413,6 @@ def load_division(
             f"(got {arch.get('features')!r}; made by an older iamappo?): re-run the imitation stage"
         )
     try:
-        want = division_feature_dim(
-            meta["env"]["num_agents"], arch["num_formations"], arch["features"]
-        )
-        if arch["in_dim"] != want:
-            raise ValueError(
-                f"in_dim {arch['in_dim']} but features {arch['features']!r} give {want} values"
-            )
         pi_f = DivisionPolicy(
             arch["in_dim"], arch["num_formations"], arch["hidden_sizes"], arch["features"]
         )
