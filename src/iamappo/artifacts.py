@@ -35,7 +35,7 @@ from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 from torch import nn
 
-from iamappo.checkpoint import CheckpointError
+from iamappo.checkpoint import CheckpointError, read_document
 from iamappo.networks import GaussianActor
 
 FORMAT = "iamappo-policy"
@@ -188,25 +188,8 @@ def _read_document(run: Path, stage: str | tuple[str, ...] | None) -> dict[str, 
         )
     if not path.is_file():
         raise CheckpointError(f"{path} is missing: {run} holds no trained {what}; {_TRAIN_FIRST}")
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise CheckpointError(f"{path} is not valid JSON ({err}): {_TRAIN_FIRST}") from err
-    if not isinstance(document, dict) or document.get("format") != FORMAT:
-        raise CheckpointError(
-            f'{path} is not an iamappo policy artifact (no "format": "{FORMAT}"); if an older '
-            f"iamappo wrote it, {_TRAIN_FIRST}"
-        )
-    if document.get("version") != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path} has format version {document.get('version')!r}; this code reads version "
-            f"{FORMAT_VERSION}: load it with the iamappo version that wrote it"
-        )
-    for field, kind in (("stage", str), ("weights_sha256", str), ("network", dict)):
-        if not isinstance(document.get(field), kind):
-            raise CheckpointError(
-                f"{path} lacks a valid {field!r} ({kind.__name__}): {_TRAIN_FIRST}"
-            )
+    fields = {"stage": str, "weights_sha256": str, "network": dict}
+    document = read_document(path, FORMAT, FORMAT_VERSION, "policy artifact", fields, _TRAIN_FIRST)
     if not _valid_network(document["network"]):
         raise CheckpointError(
             f"{path}: network {document['network']} is malformed (expected positive ints obs_dim, "

@@ -283,6 +283,28 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     return dirs[-1] if dirs else None
 
 
+def read_document(
+    path: Path, fmt: str, version: int, what: str, fields: dict[str, type], fix: str
+) -> dict[str, Any]:
+    """One of our versioned JSON documents, with its ``format``, ``version`` and the types of
+    ``fields`` checked; otherwise a CheckpointError naming ``path``, the problem and ``fix``."""
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path} is not valid JSON ({e}), corrupt or truncated: {fix}") from e
+    if not isinstance(document, dict) or document.get("format") != fmt:
+        raise CheckpointError(f'{path} is not an iamappo {what} (no "format": "{fmt}"): {fix}')
+    if document.get("version") != version:
+        raise CheckpointError(
+            f"{path} has unknown format version {document.get('version')!r}; this code reads "
+            f"version {version}: load it with the iamappo version that wrote it"
+        )
+    for field, kind in fields.items():
+        if not isinstance(document.get(field), kind):
+            raise CheckpointError(f"{path} lacks a valid {field!r} ({kind.__name__}): {fix}")
+    return document
+
+
 def load_checkpoint(path: str | Path) -> tuple[Any, dict[str, Any], int]:
     """(state, meta, step) from a checkpoint directory written by :func:`save_checkpoint`.
 
@@ -302,22 +324,8 @@ def load_checkpoint(path: str | Path) -> tuple[Any, dict[str, Any], int]:
     for p in (json_path, tensors_path):
         if not p.is_file():
             raise CheckpointError(f"{p} is missing, so the checkpoint is incomplete: {fix}")
-    try:
-        document = json.loads(json_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(
-            f"{json_path} is not valid JSON ({e}), corrupt or truncated: {fix}"
-        ) from e
-    if not isinstance(document, dict) or document.get("format") != FORMAT:
-        raise CheckpointError(f'{json_path} is not an iamappo checkpoint (no "format": "{FORMAT}")')
-    if document.get("version") != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{json_path} has unknown format version {document.get('version')!r}; this code reads "
-            f"version {FORMAT_VERSION}: load it with the iamappo version that wrote it"
-        )
-    for field, kind in (("step", int), ("tensors_sha256", str), ("meta", dict)):
-        if not isinstance(document.get(field), kind):
-            raise CheckpointError(f"{json_path} lacks a valid {field!r} ({kind.__name__}): {fix}")
+    fields = {"step": int, "tensors_sha256": str, "meta": dict}
+    document = read_document(json_path, FORMAT, FORMAT_VERSION, "checkpoint", fields, fix)
     if "state" not in document:
         raise CheckpointError(f"{json_path} lacks the 'state' skeleton: {fix}")
     recorded, actual = document["tensors_sha256"], _sha256(tensors_path)
