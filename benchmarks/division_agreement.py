@@ -14,18 +14,18 @@ import itertools
 
 import torch
 
-from iamappo.distill import load_student
-from iamappo.division import (
+from iamappo.env import FMAConfig, FMAEnv
+from iamappo.evaluation.methods import Artifacts
+from iamappo.evaluation.shipped import pretrained_artifacts
+from iamappo.hierarchy.rules import (
     LearnedRule,
     aggregate_confidence,
     central_confidence,
     pattern_from_confidence,
 )
-from iamappo.env import FMAConfig, FMAEnv
-from iamappo.imitation import load_division
-from iamappo.methods import Artifacts
-from iamappo.shipped import pretrained_artifacts
-from iamappo.teachers import actor_policy
+from iamappo.stages.distill import load_student
+from iamappo.stages.imitate import load_division
+from iamappo.stages.teacher import actor_policy
 
 EDGES = (0.0, 1.0, 2.0, 2.5, 2.7, 2.9, 3.1, 3.5, 5.0, float("inf"))
 

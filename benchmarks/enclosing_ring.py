@@ -12,10 +12,10 @@ import argparse
 
 import torch
 
-from iamappo.division import fixed_rule
 from iamappo.env import FMAConfig, FMAEnv
-from iamappo.rollout import Policy, rollout
-from iamappo.teachers import summarise
+from iamappo.hierarchy.rollout import Policy, rollout
+from iamappo.hierarchy.rules import fixed_rule
+from iamappo.stages.teacher import summarise
 
 
 def ring_policy(radius: float) -> Policy:

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import argparse
 
-from iamappo.division import central_rule, fixed_rule, random_rule
 from iamappo.env import FMAConfig, FMAEnv
-from iamappo.rollout import heuristic_policy, random_policy, rollout
+from iamappo.hierarchy.rollout import heuristic_policy, random_policy, rollout
+from iamappo.hierarchy.rules import central_rule, fixed_rule, random_rule
 
 ROWS = {
     "scripted, held in F8": (heuristic_policy, fixed_rule(8)),

@@ -17,8 +17,8 @@ import time
 
 import torch
 
-from iamappo.division import fixed_rule
 from iamappo.env import FMAConfig, FMAEnv
+from iamappo.hierarchy.rules import fixed_rule
 from iamappo.mappo import MAPPOConfig
 from iamappo.mappo.trainer import MAPPO, Task, collect
 

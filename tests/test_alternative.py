@@ -8,11 +8,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from iamappo.alternative import FinetuneConfig, at_reward, finetune, load_finetuned
-from iamappo.artifacts import artifact_id, save_actor
-from iamappo.checkpoint import CheckpointError
-from iamappo.distill import load_student
-from iamappo.division import (
+from iamappo.common.artifact import artifact_id, save_actor
+from iamappo.common.checkpoint import CheckpointError
+from iamappo.common.networks import GaussianActor
+from iamappo.env.config import ConfigError, FMAConfig
+from iamappo.env.fma import FMAEnv
+from iamappo.evaluation.methods import METHODS, Artifacts, build, method
+from iamappo.hierarchy.rollout import rollout
+from iamappo.hierarchy.rules import (
     CentralRule,
     DivisionPolicy,
     LeaderFollowerRule,
@@ -20,13 +23,10 @@ from iamappo.division import (
     RandomRule,
     division_feature_dim,
 )
-from iamappo.env.config import ConfigError, FMAConfig
-from iamappo.env.fma import FMAEnv
-from iamappo.imitation import load_division, save_division
 from iamappo.mappo.config import MAPPOConfig
-from iamappo.methods import METHODS, Artifacts, build, method
-from iamappo.networks import GaussianActor
-from iamappo.rollout import rollout
+from iamappo.stages.distill import load_student
+from iamappo.stages.finetune import FinetuneConfig, at_reward, finetune, load_finetuned
+from iamappo.stages.imitate import load_division, save_division
 
 ENV = FMAConfig(episode_length=10)
 TINY = MAPPOConfig(

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from iamappo.artifacts import (
+from iamappo.common.artifact import (
     POLICY_FILE,
     POLICY_META,
     actor_spec,
@@ -16,9 +16,9 @@ from iamappo.artifacts import (
     load_actor,
     save_actor,
 )
-from iamappo.checkpoint import CheckpointError
+from iamappo.common.checkpoint import CheckpointError
+from iamappo.common.networks import GaussianActor
 from iamappo.env import FMAConfig
-from iamappo.networks import GaussianActor
 
 ENV = FMAConfig()
 META = {"stage": "teacher", "env": ENV.to_dict(), "config": {"hidden": (8, 4), "lr": 1e-3}}

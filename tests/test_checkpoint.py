@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from safetensors.torch import load_file, save_file
 
-from iamappo.checkpoint import (
+from iamappo.common.checkpoint import (
     CheckpointError,
     check_compatible,
     flatten_state,

@@ -5,13 +5,13 @@ import json
 import torch
 from PIL import Image
 
-from iamappo.alternative import load_finetuned
 from iamappo.cli import main, parse_overrides
-from iamappo.distill import load_student
+from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
-from iamappo.imitation import load_division
-from iamappo.networks import GaussianActor
-from iamappo.teachers import TeacherConfig, save_policy
+from iamappo.stages.distill import load_student
+from iamappo.stages.finetune import load_finetuned
+from iamappo.stages.imitate import load_division
+from iamappo.stages.teacher import TeacherConfig, save_policy
 
 
 def test_demo_writes_a_gif_and_a_reward_plot(tmp_path, capsys) -> None:

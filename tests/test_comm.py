@@ -2,7 +2,7 @@
 
 import torch
 
-from iamappo import comm
+from iamappo.hierarchy import comm
 
 
 def test_centralised_and_leader_follower_bits_per_step() -> None:

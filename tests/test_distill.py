@@ -8,11 +8,16 @@ from pathlib import Path
 import pytest
 import torch
 
-import iamappo.distill as distill
-from iamappo.artifacts import POLICY_FILE, POLICY_META, artifact_id, save_actor
-from iamappo.checkpoint import CheckpointError, latest_checkpoint
-from iamappo.configbase import ConfigError
-from iamappo.distill import (
+import iamappo.stages.distill as distill
+from iamappo.common.artifact import POLICY_FILE, POLICY_META, artifact_id, save_actor
+from iamappo.common.checkpoint import CheckpointError, latest_checkpoint
+from iamappo.common.config import ConfigError
+from iamappo.common.networks import GaussianActor
+from iamappo.common.runlog import read_csv
+from iamappo.env import FMAConfig, FMAEnv
+from iamappo.mappo import MAPPOConfig
+from iamappo.mappo.trainer import TrainingError
+from iamappo.stages.distill import (
     DistillConfig,
     ReplayMemory,
     collect,
@@ -22,12 +27,7 @@ from iamappo.distill import (
     load_teachers,
     train_student,
 )
-from iamappo.env import FMAConfig, FMAEnv
-from iamappo.mappo import MAPPOConfig
-from iamappo.mappo.trainer import TrainingError
-from iamappo.networks import GaussianActor
-from iamappo.runlog import read_csv
-from iamappo.teachers import TeacherConfig, actor_policy, save_policy
+from iamappo.stages.teacher import TeacherConfig, actor_policy, save_policy
 
 # short episodes, many of them (what the student generalises from is the variety of initial
 # states), and a pursuer that starts close, so that R < 0 within the episode

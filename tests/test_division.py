@@ -6,8 +6,12 @@ import math
 import pytest
 import torch
 
-from iamappo import comm
-from iamappo.division import (
+from iamappo.env import FMAConfig, FMAEnv
+from iamappo.env.core import observe
+from iamappo.env.geometry import regular_polygon
+from iamappo.hierarchy import comm
+from iamappo.hierarchy.rollout import heuristic_policy, rollout
+from iamappo.hierarchy.rules import (
     DivisionPolicy,
     FunctionRule,
     LeaderFollowerRule,
@@ -22,10 +26,6 @@ from iamappo.division import (
     pattern_from_confidence,
     random_rule,
 )
-from iamappo.env import FMAConfig, FMAEnv
-from iamappo.env.core import observe
-from iamappo.geometry import regular_polygon
-from iamappo.rollout import heuristic_policy, rollout
 
 
 def place(

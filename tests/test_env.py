@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from iamappo.division import central_rule, fixed_rule
 from iamappo.env import FMAConfig, FMAEnv
-from iamappo.rollout import heuristic_policy, random_policy, rollout
+from iamappo.hierarchy.rollout import heuristic_policy, random_policy, rollout
+from iamappo.hierarchy.rules import central_rule, fixed_rule
 
 
 def run(env: FMAEnv, steps: int, seed: int) -> list[torch.Tensor]:

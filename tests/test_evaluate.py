@@ -12,12 +12,11 @@ import pytest
 import torch
 from PIL import Image
 
-from iamappo import comm, evaluate
-from iamappo.alternative import FinetuneConfig
-from iamappo.artifacts import artifact_id, save_actor
-from iamappo.division import DivisionPolicy, division_feature_dim
+from iamappo.common.artifact import artifact_id, save_actor
+from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
-from iamappo.evaluate import (
+from iamappo.evaluation import evaluate
+from iamappo.evaluation.evaluate import (
     METRIC_FIELDS,
     TEXT_FIELDS,
     MethodResult,
@@ -27,11 +26,13 @@ from iamappo.evaluate import (
     validate_metrics,
     write,
 )
-from iamappo.imitation import save_division
-from iamappo.methods import METHODS, Artifacts
-from iamappo.networks import GaussianActor
-from iamappo.render_method import render_method
-from iamappo.rollout import rollout
+from iamappo.evaluation.methods import METHODS, Artifacts
+from iamappo.evaluation.render import render_method
+from iamappo.hierarchy import comm
+from iamappo.hierarchy.rollout import rollout
+from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim
+from iamappo.stages.finetune import FinetuneConfig
+from iamappo.stages.imitate import save_division
 
 ENV = FMAConfig(episode_length=10)
 E = 8

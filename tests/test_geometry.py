@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.spatial.distance import directed_hausdorff
 
-from iamappo.geometry import hausdorff, pairwise_distance, regular_polygon
+from iamappo.env.geometry import hausdorff, pairwise_distance, regular_polygon
 
 
 def scipy_hausdorff(a: np.ndarray, b: np.ndarray) -> float:

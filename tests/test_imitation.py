@@ -7,13 +7,21 @@ from pathlib import Path
 import pytest
 import torch
 
-from iamappo import imitation
-from iamappo.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
-from iamappo.configbase import ConfigError
-from iamappo.division import DivisionPolicy, LearnedRule, division_feature_dim, division_features
+from iamappo.common.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from iamappo.common.config import ConfigError
+from iamappo.common.runlog import read_csv
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.env.core import Tables
-from iamappo.imitation import (
+from iamappo.hierarchy.rollout import heuristic_policy, random_policy
+from iamappo.hierarchy.rules import (
+    DivisionPolicy,
+    LearnedRule,
+    division_feature_dim,
+    division_features,
+)
+from iamappo.mappo.trainer import TrainingError
+from iamappo.stages import imitate as imitation
+from iamappo.stages.imitate import (
     Demonstrations,
     ImitationConfig,
     agreement_report,
@@ -22,9 +30,6 @@ from iamappo.imitation import (
     lost_teammates,
     train_imitation,
 )
-from iamappo.mappo.trainer import TrainingError
-from iamappo.rollout import heuristic_policy, random_policy
-from iamappo.runlog import read_csv
 
 # short episodes with the pursuer 1-6 m away: both patterns occur, little chatter
 EASY = FMAConfig(episode_length=10, adversary_init_distance=(1.0, 6.0))

@@ -13,13 +13,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from iamappo.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
-from iamappo.division import fixed_rule
+from iamappo.common.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from iamappo.common.runlog import read_csv
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.env.core import observe
+from iamappo.hierarchy.rules import fixed_rule
 from iamappo.mappo import MAPPOConfig
 from iamappo.mappo.trainer import MAPPO, Task, TrainingError, collect, total_reward, train
-from iamappo.runlog import read_csv
 
 ENV = FMAConfig(episode_length=6)
 TINY = MAPPOConfig(

@@ -7,8 +7,8 @@ import pytest
 from PIL import Image
 
 from iamappo.cli import main
-from iamappo.plots import plot_curves, smooth, stage_of
-from iamappo.runlog import RunLog
+from iamappo.common.runlog import RunLog
+from iamappo.evaluation.plots import plot_curves, smooth, stage_of
 
 
 def test_smooth_is_a_trailing_mean_over_finite_values() -> None:

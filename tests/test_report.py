@@ -5,7 +5,8 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from iamappo.report import (
+from iamappo.common.runlog import RunLog
+from iamappo.evaluation.report import (
     check_claims,
     claims_markdown,
     communication_markdown,
@@ -14,7 +15,6 @@ from iamappo.report import (
     plot_returns,
     r_at_trend,
 )
-from iamappo.runlog import RunLog
 
 
 def summary(r: float, comm_kb: float, up_kb: float = 0.0) -> dict[str, float]:

@@ -11,13 +11,13 @@ import pytest
 import torch
 from PIL import Image
 
-from iamappo.artifacts import artifact_id
-from iamappo.checkpoint import CheckpointError
 from iamappo.cli import main
-from iamappo.evaluate import evaluate_methods, validate_metrics
-from iamappo.methods import Artifacts
-from iamappo.reproduce import PRESETS, STAGE_FILE, Pipeline
-from iamappo.shipped import export_policies
+from iamappo.common.artifact import artifact_id
+from iamappo.common.checkpoint import CheckpointError
+from iamappo.evaluation.evaluate import evaluate_methods, validate_metrics
+from iamappo.evaluation.methods import Artifacts
+from iamappo.evaluation.shipped import export_policies
+from iamappo.pipeline.reproduce import PRESETS, STAGE_FILE, Pipeline
 
 SMOKE = PRESETS["smoke"]
 STAGES = ["teacher8", "teacher4", "student", "division", "at_ce", "at_il", "evaluation", "report"]

@@ -6,10 +6,10 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from iamappo.checkpoint import CheckpointError
 from iamappo.cli import main
-from iamappo.evaluate import evaluate_methods, validate_metrics
-from iamappo.shipped import policies_dir, pretrained_artifacts
+from iamappo.common.checkpoint import CheckpointError
+from iamappo.evaluation.evaluate import evaluate_methods, validate_metrics
+from iamappo.evaluation.shipped import policies_dir, pretrained_artifacts
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -44,6 +44,6 @@ def test_evaluate_and_render_pretrained_from_the_command_line(tmp_path: Path, ca
 
 
 def test_a_missing_shipped_file_is_named(tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setattr("iamappo.shipped.policies_dir", lambda: tmp_path)
+    monkeypatch.setattr("iamappo.evaluation.shipped.policies_dir", lambda: tmp_path)
     with pytest.raises(CheckpointError, match=r"student/policy.safetensors.*ships no pretrained"):
         pretrained_artifacts()

@@ -6,11 +6,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from iamappo.checkpoint import CheckpointError
 from iamappo.cli import load_teacher_config, main
+from iamappo.common.checkpoint import CheckpointError
 from iamappo.env import ConfigError, FMAConfig
 from iamappo.mappo import MAPPOConfig
-from iamappo.teachers import (
+from iamappo.stages.teacher import (
     POLICY_FILE,
     TeacherConfig,
     evaluate_teacher,

@@ -11,10 +11,10 @@ from typing import Any
 
 import yaml
 
-from iamappo.checkpoint import CheckpointError
+from iamappo.common.checkpoint import CheckpointError
 from iamappo.env.config import ConfigError, FMAConfig
 from iamappo.mappo.trainer import TrainingError
-from iamappo.teachers import TeacherConfig
+from iamappo.stages.teacher import TeacherConfig
 
 
 def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
@@ -76,7 +76,7 @@ def _print_table(rows: dict[str, dict[str, float]], keys: Sequence[str]) -> None
 
 
 def _distill(args: argparse.Namespace) -> None:
-    from iamappo.distill import DistillConfig, train_student
+    from iamappo.stages.distill import DistillConfig, train_student
 
     config = load_stage_config(DistillConfig, args.config, args.overrides)
     out = train_student(config, args.teachers, args.out, resume=args.resume)
@@ -86,7 +86,7 @@ def _distill(args: argparse.Namespace) -> None:
 
 
 def _report_student(student: str, teachers: Sequence[str], episodes: int, seed: int) -> None:
-    from iamappo.distill import evaluate_student
+    from iamappo.stages.distill import evaluate_student
 
     for c, r in evaluate_student(student, teachers, episodes=episodes, seed=seed).items():
         print(
@@ -102,15 +102,15 @@ def _evaluate_student(args: argparse.Namespace) -> None:
 
 
 def _imitate(args: argparse.Namespace) -> None:
-    from iamappo.artifacts import artifact_id
-    from iamappo.distill import load_student
-    from iamappo.imitation import (
+    from iamappo.common.artifact import artifact_id
+    from iamappo.stages.distill import load_student
+    from iamappo.stages.imitate import (
         ImitationConfig,
         evaluate_division,
         load_division,
         train_imitation,
     )
-    from iamappo.teachers import actor_policy
+    from iamappo.stages.teacher import actor_policy
 
     config = load_stage_config(ImitationConfig, args.config, args.overrides)
     student, meta = load_student(args.student, device=config.device)
@@ -128,7 +128,7 @@ def _imitate(args: argparse.Namespace) -> None:
 
 
 def _finetune(args: argparse.Namespace) -> None:
-    from iamappo.alternative import FinetuneConfig, finetune
+    from iamappo.stages.finetune import FinetuneConfig, finetune
 
     config = load_stage_config(FinetuneConfig, args.config, args.overrides)
     config = dataclasses.replace(config, division=args.division)
@@ -137,7 +137,7 @@ def _finetune(args: argparse.Namespace) -> None:
 
 
 def _plot(args: argparse.Namespace) -> None:
-    from iamappo.plots import CURVES, plot_curves, stage_of
+    from iamappo.evaluation.plots import CURVES, plot_curves, stage_of
 
     labels = args.labels or [Path(d).name for d in args.run_dirs]
     if len(labels) != len(args.run_dirs):
@@ -148,8 +148,8 @@ def _plot(args: argparse.Namespace) -> None:
 
 
 def _artifacts(args: argparse.Namespace) -> Any:
-    from iamappo.methods import Artifacts
-    from iamappo.shipped import pretrained_artifacts
+    from iamappo.evaluation.methods import Artifacts
+    from iamappo.evaluation.shipped import pretrained_artifacts
 
     if args.pretrained == bool(args.run):
         raise ConfigError("give either --run DIR (a reproduce run) or --pretrained")
@@ -157,7 +157,7 @@ def _artifacts(args: argparse.Namespace) -> Any:
 
 
 def _reproduce(args: argparse.Namespace) -> None:
-    from iamappo.reproduce import PRESETS, eta_minutes, reproduce
+    from iamappo.pipeline.reproduce import PRESETS, eta_minutes, reproduce
 
     out = args.out or f"runs/{args.preset}" + (f"-seed{args.seed}" if args.seed else "")
     if args.preset in PRESETS:
@@ -169,7 +169,7 @@ def _reproduce(args: argparse.Namespace) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> None:
-    from iamappo.evaluate import communication_table, evaluate_methods, write
+    from iamappo.evaluation.evaluate import communication_table, evaluate_methods, write
 
     result = evaluate_methods(
         _artifacts(args), args.methods, episodes=args.episodes, seed=args.seed, skip_missing=True
@@ -183,7 +183,7 @@ def _evaluate(args: argparse.Namespace) -> None:
 
 
 def _render(args: argparse.Namespace) -> None:
-    from iamappo.render_method import render_method
+    from iamappo.evaluation.render import render_method
 
     shown = render_method(_artifacts(args), args.method, args.out, seed=args.seed)
     state = (
@@ -196,7 +196,7 @@ EVAL_KEYS = ("R", "R_ci95", "R_f", "R_a", "R_e", "collisions", "out_of_area", "f
 
 
 def _train_teacher(args: argparse.Namespace) -> None:
-    from iamappo.teachers import train_teacher
+    from iamappo.stages.teacher import train_teacher
 
     config = load_teacher_config(args.config, args.formation, args.overrides, args.reward)
     out = train_teacher(config, args.out, resume=args.resume)
@@ -204,14 +204,14 @@ def _train_teacher(args: argparse.Namespace) -> None:
 
 
 def _evaluate_teacher(args: argparse.Namespace) -> None:
-    from iamappo.teachers import evaluate_teacher
+    from iamappo.stages.teacher import evaluate_teacher
 
     results = evaluate_teacher(args.run_dir, episodes=args.episodes, seed=args.seed)
     _print_table(results, EVAL_KEYS)
 
 
 def _demo(args: argparse.Namespace) -> None:
-    from iamappo.demo import run_demo
+    from iamappo.evaluation.demo import run_demo
 
     config = load_config(args.config, args.overrides)
     print(f"running {args.episodes} episodes of the scripted controller (central division rule)")
@@ -227,10 +227,10 @@ def _demo(args: argparse.Namespace) -> None:
 
 
 def _comm(args: argparse.Namespace) -> None:
-    from iamappo.demo import communication_table
-    from iamappo.division import central_rule
     from iamappo.env.fma import FMAEnv
-    from iamappo.rollout import heuristic_policy, rollout
+    from iamappo.evaluation.demo import communication_table
+    from iamappo.hierarchy.rollout import heuristic_policy, rollout
+    from iamappo.hierarchy.rules import central_rule
 
     config = load_config(args.config, args.overrides)
     env = FMAEnv(config, num_envs=args.episodes, seed=args.seed)

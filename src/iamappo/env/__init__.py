@@ -25,6 +25,6 @@ __all__ = [
 
 def parallel_env(*args, **kwargs):
     """A PettingZoo ``ParallelEnv`` of one FMA episode (see ``FMAParallelEnv``'s arguments)."""
-    from iamappo.env.pettingzoo import FMAParallelEnv
+    from iamappo.hierarchy.pettingzoo import FMAParallelEnv
 
     return FMAParallelEnv(*args, **kwargs)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import yaml
 
-from iamappo.configbase import ConfigBase, ConfigError
+from iamappo.common.config import ConfigBase, ConfigError
 
 Team = tuple[int, ...]
 

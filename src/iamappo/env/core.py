@@ -15,7 +15,13 @@ import torch
 
 from iamappo.env.adversary import ADVERSARY_POLICIES
 from iamappo.env.config import FMAConfig
-from iamappo.geometry import hausdorff, norm, pairwise_distance, regular_polygon, square_distance
+from iamappo.env.geometry import (
+    hausdorff,
+    norm,
+    pairwise_distance,
+    regular_polygon,
+    square_distance,
+)
 
 T = TypeVar("T")
 

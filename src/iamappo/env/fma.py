@@ -121,7 +121,7 @@ class FMAEnv:
 
     def render(self, env_index: int = 0) -> np.ndarray:
         """An RGB frame ``[H, W, 3]`` uint8 of env ``env_index``."""
-        from iamappo.env.render import render_frame
+        from iamappo.env.draw import render_frame
 
         return render_frame(self.config, self.tables, self.state, self.obs.neighbours, env_index)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from iamappo.configbase import ConfigBase
+from iamappo.common.config import ConfigBase
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,20 +20,20 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from iamappo.checkpoint import (
+from iamappo.common.checkpoint import (
     check_compatible,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
-from iamappo.division import DivisionRule
+from iamappo.common.networks import Critic, GaussianActor, RunningMeanStd
+from iamappo.common.runlog import RunLog
 from iamappo.env.config import FMAConfig
 from iamappo.env.core import FMAState, RewardTerms, observe
 from iamappo.env.fma import FMAEnv
+from iamappo.hierarchy.rules import DivisionRule
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.gae import compute_gae
-from iamappo.networks import Critic, GaussianActor, RunningMeanStd
-from iamappo.runlog import RunLog
 
 log = logging.getLogger(__name__)
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from iamappo.demo import pick_episode
-from iamappo.distill import load_student
 from iamappo.env.config import FMAConfig
+from iamappo.env.draw import render_frame, save_gif
 from iamappo.env.fma import FMAEnv
-from iamappo.env.render import render_frame, save_gif
-from iamappo.methods import Artifacts, build, method
-from iamappo.rollout import rollout
+from iamappo.evaluation.demo import pick_episode
+from iamappo.evaluation.methods import Artifacts, build, method
+from iamappo.hierarchy.rollout import rollout
+from iamappo.stages.distill import load_student
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +39,7 @@ def render_method(
     """Run ``num_envs`` seeded episodes of method ``name`` and save one of them as a GIF.
 
     ``pick="split"`` draws the env whose swarm, after its first split, is re-united for the
-    most steps, else the first env that splits, else env 0 (:func:`iamappo.demo.pick_episode`);
+    most steps, else the first env that splits, else env 0 (:func:`iamappo.evaluation.demo.pick_episode`);
     an int draws that env. Every ``frame_every``-th state from the initial one is a frame
     (``T // frame_every + 1`` frames), played at 20 / ``frame_every`` frames per second, i.e.
     twice real time at dt = 0.1 s. The env configuration is the student's.

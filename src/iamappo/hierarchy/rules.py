@@ -22,9 +22,9 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from iamappo import comm
+from iamappo.common.networks import MLP, RunningMeanStd
 from iamappo.env.core import FMAState, Tables, off_diagonal
-from iamappo.networks import MLP, RunningMeanStd
+from iamappo.hierarchy import comm
 
 if TYPE_CHECKING:
     from iamappo.env.fma import FMAEnv

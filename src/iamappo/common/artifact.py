@@ -35,8 +35,8 @@ from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 from torch import nn
 
-from iamappo.checkpoint import CheckpointError, read_document
-from iamappo.networks import GaussianActor
+from iamappo.common.checkpoint import CheckpointError, read_document
+from iamappo.common.networks import GaussianActor
 
 FORMAT = "iamappo-policy"
 FORMAT_VERSION = 1

@@ -10,7 +10,7 @@ from pathlib import Path
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from iamappo.runlog import read_csv
+from iamappo.common.runlog import read_csv
 
 CURVES = {
     "teacher": ("episode/R", "episode/R_a", "episode/R_e", "episode/collisions"),

@@ -1,7 +1,7 @@
 """Stage 3, policy imitation (IL): the decentralised division policy pi_f learns the central rule.
 
 Data: run CE-MAPPO (the central rule pi_f* decides, the low-level policy pi_s acts) and store, for
-every agent-step, h_i (what agent i hears, :func:`~iamappo.division.division_features`) and
+every agent-step, h_i (what agent i hears, :func:`~iamappo.hierarchy.rules.division_features`) and
 the central rule's one-hot instruction z_i (eq. (central control)). Training: minimise the MSE
 between pi_f(h_i) and z_i over minibatches (paper: L(theta_f) = sum_t sum_i ||pi_f(h_i) - z_i||,
 named an MSE loss). Reports on held-out CE-MAPPO episodes: how often the pattern pi_f's agents
@@ -26,8 +26,8 @@ from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 from tqdm import tqdm
 
-from iamappo.artifacts import write_atomic
-from iamappo.checkpoint import (
+from iamappo.common.artifact import write_atomic
+from iamappo.common.checkpoint import (
     CheckpointError,
     ConfigMismatchError,
     check_compatible,
@@ -35,8 +35,13 @@ from iamappo.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from iamappo.configbase import ConfigBase, is_int
-from iamappo.division import (
+from iamappo.common.config import ConfigBase, is_int
+from iamappo.common.runlog import RunLog
+from iamappo.env.config import FMAConfig
+from iamappo.env.core import Tables, team_slots
+from iamappo.env.fma import FMAEnv
+from iamappo.hierarchy.rollout import Policy
+from iamappo.hierarchy.rules import (
     FEATURE_SETS,
     DivisionPolicy,
     aggregate_confidence,
@@ -45,12 +50,7 @@ from iamappo.division import (
     division_features,
     pattern_from_confidence,
 )
-from iamappo.env.config import FMAConfig
-from iamappo.env.core import Tables, team_slots
-from iamappo.env.fma import FMAEnv
 from iamappo.mappo.trainer import TrainingError
-from iamappo.rollout import Policy
-from iamappo.runlog import RunLog
 
 DIVISION_FILE = "division.safetensors"
 DIVISION_META = "division.json"
@@ -74,7 +74,7 @@ class ImitationConfig(ConfigBase):
     hidden_sizes: tuple[int, ...] = (64, 64)
     """Hidden widths of pi_f's MLP."""
     features: str = "o+rule"
-    """pi_f's input set (:data:`~iamappo.division.FEATURE_SETS`): ``"o"`` is o_i with its slot mask
+    """pi_f's input set (:data:`~iamappo.hierarchy.rules.FEATURE_SETS`): ``"o"`` is o_i with its slot mask
     and current pattern (closest to the paper's h_i = o_i); ``"o+rule"`` adds the central rule
     applied to what agent i hears."""
     seed: int = 0
@@ -134,7 +134,7 @@ def collect_demonstrations(
     """Run ``episodes`` CE-MAPPO episodes in one batch: pi_f* decides, ``policy`` acts.
 
     At every step, before acting, each agent's (h_i, z_i) and the neighbour sets are stored;
-    h_i is :func:`~iamappo.division.division_features` of the set ``features``.
+    h_i is :func:`~iamappo.hierarchy.rules.division_features` of the set ``features``.
     """
     env = FMAEnv(env_config, num_envs=episodes, device=device, seed=seed)
     h, z, neighbours = [], [], []

@@ -7,10 +7,10 @@ from collections.abc import Callable
 
 import torch
 
-from iamappo import comm
-from iamappo.division import DivisionRule, make_rule
 from iamappo.env.core import FMAState
 from iamappo.env.fma import FMAEnv
+from iamappo.hierarchy import comm
+from iamappo.hierarchy.rules import DivisionRule, make_rule
 
 Policy = Callable[[FMAEnv, torch.Tensor], torch.Tensor]
 """``policy(env, pattern [B, N]) -> action [B, N, 2]`` for the env's current state."""
@@ -59,7 +59,7 @@ def rollout(
 
     Each step: ``pattern = division(env)`` and its cost ``division.cost(env)``, then
     ``action = policy(env, pattern)`` and step. A plain callable ``division`` is wrapped by
-    :func:`~iamappo.division.make_rule` (its bits are NaN). With ``record`` the states and
+    :func:`~iamappo.hierarchy.rules.make_rule` (its bits are NaN). With ``record`` the states and
     neighbour sets are kept for rendering.
     """
     rule = make_rule(division)

@@ -24,17 +24,17 @@ from typing import Any
 
 import torch
 
-from iamappo import comm
-from iamappo.artifacts import artifact_id, write_atomic
-from iamappo.checkpoint import CheckpointError
-from iamappo.configbase import is_int
-from iamappo.distill import load_student
-from iamappo.division import DivisionRule
+from iamappo.common.artifact import artifact_id, write_atomic
+from iamappo.common.checkpoint import CheckpointError
+from iamappo.common.config import is_int
 from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
-from iamappo.imitation import division_identity, load_division
-from iamappo.methods import METHODS, Artifacts, Method, build, method
-from iamappo.rollout import Episode, Policy, rollout
+from iamappo.evaluation.methods import METHODS, Artifacts, Method, build, method
+from iamappo.hierarchy import comm
+from iamappo.hierarchy.rollout import Episode, Policy, rollout
+from iamappo.hierarchy.rules import DivisionRule
+from iamappo.stages.distill import load_student
+from iamappo.stages.imitate import division_identity, load_division
 
 SCHEMA = "iamappo-metrics"
 SCHEMA_VERSION = 1
@@ -179,7 +179,7 @@ def evaluate_methods(
 
     The env configuration is the student's. A method whose artifact is not given
     (``Artifacts.division``, ``at_ce`` or ``at_il`` is None) raises the ValueError of
-    :func:`iamappo.methods.build`, or with ``skip_missing`` is left out and listed in
+    :func:`iamappo.evaluation.methods.build`, or with ``skip_missing`` is left out and listed in
     ``EvaluationResult.skipped``. A corrupt or mismatched artifact always raises
     CheckpointError. Raises ValueError for an unknown name, ``episodes < 2`` or nothing left
     to evaluate.

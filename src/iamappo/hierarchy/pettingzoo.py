@@ -10,9 +10,9 @@ import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from iamappo.division import DivisionRule, make_rule
 from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
+from iamappo.hierarchy.rules import DivisionRule, make_rule
 
 
 class FMAParallelEnv(ParallelEnv):
@@ -117,7 +117,7 @@ class FMAParallelEnv(ParallelEnv):
         if self.render_mode != "rgb_array":
             return None
         if not self.agents and hasattr(self, "_last"):
-            from iamappo.env.render import render_frame
+            from iamappo.env.draw import render_frame
 
             state, obs = self._last
             return render_frame(self.config, self._env.tables, state, obs.neighbours)

@@ -7,12 +7,12 @@ from pathlib import Path
 
 import torch
 
-from iamappo import comm
-from iamappo.division import central_rule
 from iamappo.env.config import FMAConfig
+from iamappo.env.draw import render_frame, save_gif
 from iamappo.env.fma import FMAEnv
-from iamappo.env.render import render_frame, save_gif
-from iamappo.rollout import Episode, heuristic_policy, rollout
+from iamappo.hierarchy import comm
+from iamappo.hierarchy.rollout import Episode, heuristic_policy, rollout
+from iamappo.hierarchy.rules import central_rule
 
 
 @dataclasses.dataclass

@@ -1,6 +1,6 @@
 """``report.md`` and its figures: the paper's Table III, Fig. 3, Fig. 4a/4b and claims, measured.
 
-Inputs are the ``methods`` of an evaluation's ``metrics.json`` (:mod:`iamappo.evaluate`: per
+Inputs are the ``methods`` of an evaluation's ``metrics.json`` (:mod:`iamappo.evaluation.evaluate`: per
 method ``R_per_episode``, ``R_per_step`` and their CIs, the terms, the events and
 ``comm_*_kB`` per episode) and the fine-tuning runs' ``metrics.csv``.
 """
@@ -15,9 +15,9 @@ from pathlib import Path
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from iamappo.comm import BITS_PER_KB, PAPER_TABLE_III, Bits, table_iii
-from iamappo.methods import METHODS
-from iamappo.runlog import read_csv
+from iamappo.common.runlog import read_csv
+from iamappo.evaluation.methods import METHODS
+from iamappo.hierarchy.comm import BITS_PER_KB, PAPER_TABLE_III, Bits, table_iii
 
 Summary = Mapping[str, float]
 EVENTS = ("collisions", "disconnections", "out_of_area", "switches")

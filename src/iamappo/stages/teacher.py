@@ -10,17 +10,17 @@ from typing import Any
 
 import torch
 
-from iamappo.artifacts import POLICY_FILE as POLICY_FILE
-from iamappo.artifacts import POLICY_META as POLICY_META
-from iamappo.artifacts import actor_spec, load_actor, save_actor
-from iamappo.checkpoint import CheckpointError
-from iamappo.division import DivisionRule, fixed_rule
+from iamappo.common.artifact import POLICY_FILE as POLICY_FILE
+from iamappo.common.artifact import POLICY_META as POLICY_META
+from iamappo.common.artifact import actor_spec, load_actor, save_actor
+from iamappo.common.checkpoint import CheckpointError
+from iamappo.common.networks import GaussianActor
 from iamappo.env.config import ConfigError, FMAConfig
 from iamappo.env.fma import FMAEnv
+from iamappo.hierarchy.rollout import Episode, Policy, heuristic_policy, random_policy, rollout
+from iamappo.hierarchy.rules import DivisionRule, fixed_rule
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.trainer import REWARDS, Task, train
-from iamappo.networks import GaussianActor
-from iamappo.rollout import Episode, Policy, heuristic_policy, random_policy, rollout
 
 STAGE = "teacher"
 
@@ -94,7 +94,7 @@ def train_teacher(
 
 
 def save_policy(out_dir: str | Path, actor: GaussianActor, meta: dict[str, Any]) -> None:
-    """The stage's artifact, ``policy.safetensors`` + ``policy.json`` (:mod:`iamappo.artifacts`).
+    """The stage's artifact, ``policy.safetensors`` + ``policy.json`` (:mod:`iamappo.common.artifact`).
 
     ``meta`` is ``{"stage": "teacher", **TeacherConfig.to_dict()}``.
     """
@@ -104,7 +104,7 @@ def save_policy(out_dir: str | Path, actor: GaussianActor, meta: dict[str, Any])
 def load_policy(run_dir: str | Path, device: str = "cpu") -> tuple[GaussianActor, dict[str, Any]]:
     """(actor, its description ``{"stage", **TeacherConfig.to_dict()}``); never executes code.
 
-    Raises CheckpointError as :func:`iamappo.artifacts.load_actor`, and if the network
+    Raises CheckpointError as :func:`iamappo.common.artifact.load_actor`, and if the network
     contradicts the recorded TeacherConfig (observation size or hidden sizes).
     """
     actor, meta = load_actor(run_dir, stage=STAGE, device=device)

@@ -16,16 +16,16 @@ from typing import Any
 
 import torch
 
-from iamappo.artifacts import POLICY_META, actor_spec, artifact_id, load_actor, save_actor
-from iamappo.checkpoint import CheckpointError
-from iamappo.distill import load_student
-from iamappo.division import CentralRule, DivisionRule, LearnedRule
+from iamappo.common.artifact import POLICY_META, actor_spec, artifact_id, load_actor, save_actor
+from iamappo.common.checkpoint import CheckpointError
+from iamappo.common.networks import GaussianActor
 from iamappo.env.config import ConfigError, FMAConfig
 from iamappo.env.core import RewardTerms
-from iamappo.imitation import DIVISION_FILE, division_identity, load_division
+from iamappo.hierarchy.rules import CentralRule, DivisionRule, LearnedRule
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.trainer import RewardFn, Task, total_reward, train
-from iamappo.networks import GaussianActor
+from iamappo.stages.distill import load_student
+from iamappo.stages.imitate import DIVISION_FILE, division_identity, load_division
 
 STAGE = "finetune"
 DIVISIONS = ("ce", "il")

@@ -3,7 +3,7 @@
 ``src/iamappo/policies/`` holds, for the stages the six methods use (``student``, ``division``,
 ``at_ce``, ``at_il``), each artifact's weights (safetensors) and JSON, each stage's
 ``stage.json`` (its configuration and upstream identities), and the run's
-``evaluation/metrics.json``. :func:`pretrained_artifacts` points :mod:`iamappo.methods` at them;
+``evaluation/metrics.json``. :func:`pretrained_artifacts` points :mod:`iamappo.evaluation.methods` at them;
 :func:`export_policies` makes the directory from a run.
 """
 
@@ -13,8 +13,8 @@ import shutil
 from importlib import resources
 from pathlib import Path
 
-from iamappo.checkpoint import CheckpointError
-from iamappo.methods import Artifacts
+from iamappo.common.checkpoint import CheckpointError
+from iamappo.evaluation.methods import Artifacts
 
 STAGES = {
     "student": ("policy.safetensors", "policy.json"),

@@ -26,24 +26,14 @@ from typing import Any
 
 from tqdm import tqdm
 
-from iamappo.alternative import FinetuneConfig, finetune
-from iamappo.artifacts import artifact_id, write_atomic
-from iamappo.checkpoint import ConfigMismatchError
-from iamappo.distill import DistillConfig, load_student, train_student
+from iamappo.common.artifact import artifact_id, write_atomic
+from iamappo.common.checkpoint import ConfigMismatchError
 from iamappo.env.config import ConfigError, FMAConfig
-from iamappo.evaluate import evaluate_methods, validate_metrics, write
-from iamappo.imitation import (
-    DIVISION_META,
-    ImitationConfig,
-    division_identity,
-    load_division,
-    train_imitation,
-)
-from iamappo.mappo.config import MAPPOConfig
-from iamappo.methods import Artifacts
-from iamappo.plots import CURVES, plot_curves, stage_of
-from iamappo.render_method import render_method
-from iamappo.report import (
+from iamappo.evaluation.evaluate import evaluate_methods, validate_metrics, write
+from iamappo.evaluation.methods import Artifacts
+from iamappo.evaluation.plots import CURVES, plot_curves, stage_of
+from iamappo.evaluation.render import render_method
+from iamappo.evaluation.report import (
     check_claims,
     claims_markdown,
     communication_markdown,
@@ -52,7 +42,17 @@ from iamappo.report import (
     plot_returns,
     r_at_trend,
 )
-from iamappo.teachers import TeacherConfig, actor_policy, train_teacher
+from iamappo.mappo.config import MAPPOConfig
+from iamappo.stages.distill import DistillConfig, load_student, train_student
+from iamappo.stages.finetune import FinetuneConfig, finetune
+from iamappo.stages.imitate import (
+    DIVISION_META,
+    ImitationConfig,
+    division_identity,
+    load_division,
+    train_imitation,
+)
+from iamappo.stages.teacher import TeacherConfig, actor_policy, train_teacher
 
 log = logging.getLogger(__name__)
 

@@ -16,13 +16,13 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from iamappo.alternative import load_finetuned
-from iamappo.artifacts import artifact_id
-from iamappo.distill import load_student
-from iamappo.division import DivisionRule, LearnedRule, make_rule
-from iamappo.imitation import load_division
-from iamappo.rollout import Policy
-from iamappo.teachers import actor_policy
+from iamappo.common.artifact import artifact_id
+from iamappo.hierarchy.rollout import Policy
+from iamappo.hierarchy.rules import DivisionRule, LearnedRule, make_rule
+from iamappo.stages.distill import load_student
+from iamappo.stages.finetune import load_finetuned
+from iamappo.stages.imitate import load_division
+from iamappo.stages.teacher import actor_policy
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from iamappo.artifacts import (
+from iamappo.common.artifact import (
     POLICY_META,
     actor_spec,
     artifact_id,
@@ -29,22 +29,22 @@ from iamappo.artifacts import (
     load_actor,
     save_actor,
 )
-from iamappo.checkpoint import (
+from iamappo.common.checkpoint import (
     CheckpointError,
     check_compatible,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
-from iamappo.configbase import ConfigBase, ConfigError
-from iamappo.division import fixed_rule
+from iamappo.common.config import ConfigBase, ConfigError
+from iamappo.common.networks import GaussianActor
+from iamappo.common.runlog import RunLog
 from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
+from iamappo.hierarchy.rollout import Policy, rollout
+from iamappo.hierarchy.rules import fixed_rule
 from iamappo.mappo.trainer import TrainingError
-from iamappo.networks import GaussianActor
-from iamappo.rollout import Policy, rollout
-from iamappo.runlog import RunLog
-from iamappo.teachers import TeacherConfig, actor_policy, evaluate, load_policy, summarise
+from iamappo.stages.teacher import TeacherConfig, actor_policy, evaluate, load_policy, summarise
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,1 @@
+"""``iamappo reproduce``: presets and the cached, resumable pipeline of every stage."""

@@ -1,0 +1,1 @@
+"""The four training stages of IA-MAPPO, one module each: teacher, distill, imitate, finetune."""
