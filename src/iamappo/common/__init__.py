@@ -1,1 +1,1 @@
-"""Plumbing every layer shares: configs and errors, files, checkpoints, artifacts, runs, logs, networks."""
+"""Plumbing every layer shares: configs, errors, files, checkpoints, artifacts, runs, networks."""

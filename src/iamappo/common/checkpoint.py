@@ -26,19 +26,22 @@ One process writes to a run directory at a time.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
 import re
 import shutil
 import uuid
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+
+from iamappo.common.errors import CheckpointError, ConfigMismatchError
+from iamappo.common.files import fsync_path, sha256_file
 
 FORMAT = "iamappo-checkpoint"
 FORMAT_VERSION = 1
@@ -51,15 +54,6 @@ _STEP_DIR = re.compile(r"step_(\d+)")
 _TMP_PREFIX = ".tmp-"
 
 _KeyPath = tuple[str | int, ...]
-
-
-class CheckpointError(ValueError):
-    """A checkpoint cannot be loaded or used; the message names the path, the problem, the fix."""
-
-
-class ConfigMismatchError(CheckpointError):
-    """A readable checkpoint was written under another configuration (or other data) than the
-    run that wants to resume it: the run must start again, the checkpoint itself is fine."""
 
 
 # ---- skeleton encoding ----
@@ -170,22 +164,6 @@ def _is_item(kv: Any) -> bool:
 
 
 # ---- files ----
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def _step_dirs(root: Path) -> list[Path]:
     """Checkpoint directories under ``root``, by increasing step."""
     if not root.is_dir():
@@ -246,18 +224,18 @@ def save_checkpoint(
     old = tmp.with_name(f"{tmp.name}-old")
     try:
         save_file(owned, tmp / TENSORS_FILE)
-        _fsync(tmp / TENSORS_FILE)
-        document["tensors_sha256"] = _sha256(tmp / TENSORS_FILE)
+        fsync_path(tmp / TENSORS_FILE)
+        document["tensors_sha256"] = sha256_file(tmp / TENSORS_FILE)
         with open(tmp / JSON_FILE, "w", encoding="utf-8") as f:
             json.dump(document, f, indent=2)
             f.write("\n")
             f.flush()
             os.fsync(f.fileno())
-        _fsync(tmp)
+        fsync_path(tmp)
         if final.exists():
             os.rename(final, old)
         os.rename(tmp, final)
-        _fsync(root)
+        fsync_path(root)
     except BaseException:
         if old.exists() and not final.exists():
             os.rename(old, final)
@@ -284,7 +262,12 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
 
 
 def read_document(
-    path: Path, fmt: str, version: int, what: str, fields: dict[str, type], fix: str
+    path: Path,
+    fmt: str,
+    version: int,
+    what: str,
+    fields: Mapping[str, type | tuple[type, ...]],
+    fix: str,
 ) -> dict[str, Any]:
     """One of our versioned JSON documents, with its ``format``, ``version`` and the types of
     ``fields`` checked; otherwise a CheckpointError naming ``path``, the problem and ``fix``."""
@@ -300,8 +283,10 @@ def read_document(
             f"version {version}: load it with the iamappo version that wrote it"
         )
     for field, kind in fields.items():
-        if not isinstance(document.get(field), kind):
-            raise CheckpointError(f"{path} lacks a valid {field!r} ({kind.__name__}): {fix}")
+        if field not in document or not isinstance(document[field], kind):
+            kinds = kind if isinstance(kind, tuple) else (kind,)
+            names = " or ".join("null" if k is type(None) else k.__name__ for k in kinds)
+            raise CheckpointError(f"{path} lacks a valid {field!r} ({names}): {fix}")
     return document
 
 
@@ -328,7 +313,7 @@ def load_checkpoint(path: str | Path) -> tuple[Any, dict[str, Any], int]:
     document = read_document(json_path, FORMAT, FORMAT_VERSION, "checkpoint", fields, fix)
     if "state" not in document:
         raise CheckpointError(f"{json_path} lacks the 'state' skeleton: {fix}")
-    recorded, actual = document["tensors_sha256"], _sha256(tensors_path)
+    recorded, actual = document["tensors_sha256"], sha256_file(tensors_path)
     if actual != recorded:
         raise CheckpointError(
             f"{tensors_path} is corrupt: its sha256 {actual} is not the {recorded} recorded in "

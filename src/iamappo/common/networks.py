@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import nn
@@ -100,6 +101,32 @@ class GaussianActor(nn.Module):
         """Entropy of the (state-free) Gaussian, a scalar."""
         return torch.distributions.Normal(0.0, self.log_std.exp()).entropy().sum()
 
+    def spec(self) -> dict[str, Any]:
+        """What rebuilds the network (JSON-able): ``{"obs_dim", "act_dim", "hidden_sizes"}``.
+
+        The std's initial value is not part of it: the learned ``log_std`` is in the state.
+        """
+        linears = [m for m in self.mean.net if isinstance(m, nn.Linear)]
+        return {
+            "obs_dim": linears[0].in_features,
+            "act_dim": linears[-1].out_features,
+            "hidden_sizes": [m.out_features for m in linears[:-1]],
+        }
+
+    @classmethod
+    def from_spec(
+        cls, spec: Mapping[str, Any], state: Mapping[str, torch.Tensor] | None = None
+    ) -> GaussianActor:
+        """The actor :meth:`spec` describes, with ``state`` (a state dict) loaded if given.
+
+        Raises ValueError if ``spec`` is malformed or ``state`` does not fit the network.
+        """
+        check_spec(spec, ints=("obs_dim", "act_dim"), lists=("hidden_sizes",))
+        actor = cls(spec["obs_dim"], spec["act_dim"], spec["hidden_sizes"], init_log_std=0.0)
+        if state is not None:
+            load_state(actor, state, spec)
+        return actor
+
 
 class Critic(nn.Module):
     """V(s): ``forward(state [..., state_dim]) -> value [...]`` (or ``[..., heads]`` with
@@ -115,3 +142,31 @@ class Critic(nn.Module):
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         value = self.value(self.state_norm.normalize(state))
         return value.squeeze(-1) if self.heads == 1 else value
+
+
+def check_spec(spec: Mapping[str, Any], ints: Sequence[str], lists: Sequence[str] = ()) -> None:
+    """Raise ValueError unless every ``ints`` entry of a network spec is an int >= 1 and every
+    ``lists`` entry a list of them."""
+
+    def positive(x: Any) -> bool:
+        return isinstance(x, int) and not isinstance(x, bool) and x >= 1
+
+    bad = [k for k in ints if not positive(spec.get(k))]
+    bad += [
+        k
+        for k in lists
+        if not isinstance(spec.get(k), (list, tuple)) or not all(positive(h) for h in spec[k])
+    ]
+    if bad:
+        raise ValueError(
+            f"network {dict(spec)} is malformed: {bad} must be ints >= 1 (lists of them for "
+            f"{list(lists)})"
+        )
+
+
+def load_state(module: nn.Module, state: Mapping[str, torch.Tensor], spec: Mapping) -> None:
+    """``module.load_state_dict(state)`` (strict), or ValueError saying it does not fit ``spec``."""
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(f"the weights do not fit the network {dict(spec)} ({err})") from err

@@ -1,0 +1,160 @@
+"""The resumable run every training stage uses: refuse or resume, log, progress, save every k.
+
+A stage builds its learner, then::
+
+    run = Run(out_dir, meta, columns, total=epochs, ...)
+    if run.restored is not None:          # resuming: the saved tree of the newest checkpoint
+        learner.load(run.restored)
+    with run:
+        while not run.finished:
+            metrics = ...one iteration or epoch...
+            run.advance(metrics, state=learner.tree)   # log, progress, save when due
+
+``meta`` is the JSON-able description of everything the run's result depends on (configs,
+upstream identities, digests of collected data); resuming compares it with the checkpoint's
+and refuses, with a :class:`~iamappo.common.errors.ConfigMismatchError` listing every
+difference, when they differ. A directory that already holds a run or a finished artifact is
+refused unless ``resume``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from iamappo.common.artifact import RECORD
+from iamappo.common.checkpoint import (
+    check_compatible,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from iamappo.common.errors import TrainingError
+from iamappo.common.runlog import RunLog
+
+log = logging.getLogger(__name__)
+
+
+class Run:
+    """One resumable run of ``total`` steps (iterations or epochs) in ``out_dir``.
+
+    Attributes:
+        step: steps done so far (the checkpoint's step when resuming, else 0).
+        restored: the state tree saved with that checkpoint, or None for a fresh run.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | Path,
+        meta: Mapping[str, Any],
+        columns: Sequence[str],
+        total: int,
+        *,
+        resume: bool = False,
+        progress: bool = True,
+        desc: str = "train",
+        unit: str = "it",
+        checkpoint_every: int = 10,
+        keep_checkpoints: int = 3,
+    ) -> None:
+        self.out = Path(out_dir)
+        self.meta = dict(meta)
+        self.total = total
+        self.every, self.keep = checkpoint_every, keep_checkpoints
+        checkpoint = self.check_start(self.out, resume)
+        if resume and checkpoint is None:
+            log.info("no checkpoint in %s: starting from scratch", self.out)
+        self.step = 0
+        self.restored: Any = None
+        self.last_saved = checkpoint
+        if checkpoint is not None:
+            tree, saved, self.step = load_checkpoint(checkpoint)
+            check_compatible(saved["run"], self.meta, what="run configuration")
+            self.restored = tree
+        self._columns, self._progress, self._desc, self._unit = columns, progress, desc, unit
+
+    @staticmethod
+    def check_start(out_dir: str | Path, resume: bool) -> Path | None:
+        """Refuse a directory that holds a run or a finished artifact unless ``resume``; return
+        its newest checkpoint. Stages call it before collecting data, so a refusal costs
+        nothing."""
+        checkpoint = latest_checkpoint(out_dir)
+        if not resume and (checkpoint is not None or (Path(out_dir) / RECORD).exists()):
+            raise TrainingError(
+                f"{out_dir} already holds a run: pass --resume (resume=True) to continue it, "
+                "or choose a new directory"
+            )
+        return checkpoint
+
+    @property
+    def finished(self) -> bool:
+        return self.step >= self.total
+
+    def __enter__(self) -> Run:
+        self.runlog = RunLog(self.out, self._columns, resume_step=self.step or None)
+        self.bar = tqdm(
+            total=self.total,
+            initial=self.step,
+            disable=not self._progress,
+            desc=self._desc,
+            unit=self._unit,
+        )
+        return self
+
+    def advance(
+        self,
+        metrics: Mapping[str, float],
+        state: Callable[[], Any],
+        postfix: Mapping[str, str] | None = None,
+    ) -> None:
+        """One step done: log ``metrics``, move the bar, and save ``state()`` when due (every
+        ``checkpoint_every`` steps and at the last)."""
+        self.step += 1
+        self.runlog.log(self.step, metrics)
+        self.bar.update(1)
+        if postfix:
+            self.bar.set_postfix(postfix)
+        if self.step % self.every == 0 or self.step == self.total:
+            meta = {"run": self.meta, "metrics": dict(metrics)}
+            self.last_saved = save_checkpoint(self.out, self.step, state(), meta, keep=self.keep)
+
+    def __exit__(
+        self,
+        kind: type[BaseException] | None,
+        err: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.bar.close()
+        self.runlog.close()
+        if isinstance(err, TrainingError):
+            raise TrainingError(
+                f"{err}; last good checkpoint: {self.last_saved or 'none'}"
+            ) from err
+
+
+Stateful = Any
+"""A module or optimizer (``state_dict`` / ``load_state_dict``) or a ``torch.Generator``
+(``get_state`` / ``set_state``)."""
+
+
+def snapshot(parts: Mapping[str, Stateful]) -> dict[str, Any]:
+    """The checkpoint tree of named parts: each one's state dict, or a generator's state."""
+    return {
+        name: part.get_state() if isinstance(part, torch.Generator) else part.state_dict()
+        for name, part in parts.items()
+    }
+
+
+def restore(tree: Mapping[str, Any], parts: Mapping[str, Stateful]) -> None:
+    """Load a :func:`snapshot` tree back into the same named parts."""
+    for name, part in parts.items():
+        if isinstance(part, torch.Generator):
+            part.set_state(tree[name])
+        else:
+            part.load_state_dict(tree[name])
