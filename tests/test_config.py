@@ -1,10 +1,16 @@
-"""FMAConfig: paper defaults, validation naming the field, YAML round trip."""
+"""FMAConfig and MAPPOConfig: paper defaults, types and values checked naming the field, YAML
+round trip."""
 
 import math
+import typing
 
 import pytest
+import torch
 
-from iamappo.env import ConfigError, FMAConfig
+from iamappo.common import errors
+from iamappo.env import ConfigError, FMAConfig, FMAEnv
+from iamappo.env.config import MAX_MAGNITUDE
+from iamappo.mappo import MAPPOConfig
 
 
 def test_defaults_are_the_papers() -> None:
@@ -79,3 +85,183 @@ def test_other_swarm_sizes_validate() -> None:
         initial_formation=12,
     )
     assert c.max_teammates == 11
+
+
+def test_env_exports_the_one_config_error() -> None:
+    assert ConfigError is errors.ConfigError
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"num_agents": True}, "num_agents"),
+        ({"episode_length": "200"}, "episode_length"),
+        ({"formations": 8}, "formations"),
+        ({"division_intervals": ((2.8,), (0.0, 2.8))}, "division_intervals"),
+        ({"adversary_init_distance": (5.0, 6.0, 7.0)}, "adversary_init_distance"),
+        ({"contacts": 1}, "contacts"),
+    ],
+)
+def test_wrong_types_raise_naming_the_field(changes: dict, field: str) -> None:
+    with pytest.raises(ConfigError, match=rf"FMAConfig\.{field}"):
+        FMAConfig(**changes)
+
+
+def test_lists_become_tuples_and_ints_floats() -> None:
+    c = FMAConfig.from_dict(
+        {
+            "formations": [8, 4],
+            "max_speeds": [1, 2],
+            "teams": [[list(range(8))], [[0, 1, 2, 3], [4, 5, 6, 7]]],
+            "division_intervals": [[2.8, math.inf], [0, 2.8]],
+        }
+    )
+    assert c.formations == (8, 4) and c.max_speeds == (1.0, 2.0)
+    assert all(isinstance(v, float) for v in c.max_speeds)
+    assert c.teams == FMAConfig().teams and c.division_intervals == ((2.8, math.inf), (0.0, 2.8))
+    assert hash(c) == hash(FMAConfig(max_speeds=(1.0, 2.0)))  # all tuples: hashable, equal
+
+
+def test_replace_checks_again() -> None:
+    assert FMAConfig().replace(episode_length=9).episode_length == 9
+    with pytest.raises(ConfigError, match=r"FMAConfig\.episode_length="):
+        FMAConfig().replace(episode_length=0)
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"num_envs": 0}, "num_envs"),
+        ({"gamma": 0.0}, "gamma"),
+        ({"credit": "shared"}, "credit"),
+        ({"hidden_sizes": ()}, "hidden_sizes"),
+        ({"num_envs": 3, "rollout_steps": 5, "num_minibatches": 4}, "num_minibatches"),
+        ({"seed": 1.5}, "seed"),
+    ],
+)
+def test_mappo_impossible_values_raise_naming_the_field(changes: dict, field: str) -> None:
+    with pytest.raises(ConfigError, match=rf"MAPPOConfig\.{field}="):
+        MAPPOConfig(**changes)
+
+
+def test_mappo_round_trip(tmp_path) -> None:
+    config = MAPPOConfig.from_dict({"hidden_sizes": [32, 16], "actor_lr": "3e-4"})
+    assert config.hidden_sizes == (32, 16) and config.actor_lr == 3e-4
+    path = tmp_path / "mappo.yaml"
+    config.to_yaml(path)
+    assert MAPPOConfig.from_yaml(path) == config
+
+
+FLOATS = [name for name, hint in typing.get_type_hints(FMAConfig).items() if hint is float]
+ONE_AGENT = {
+    "num_agents": 1,
+    "formations": (1,),
+    "teams": (((0,),),),
+    "max_speeds": (0.5,),
+    "division_intervals": ((0.0, math.inf),),
+    "template_radii": (0.0,),
+    "initial_formation": 1,
+}
+
+
+@pytest.mark.parametrize("value", [math.inf, -math.inf, math.nan])
+@pytest.mark.parametrize("field", FLOATS)
+def test_non_finite_numbers_are_refused_naming_the_field(field: str, value: float) -> None:
+    with pytest.raises(ConfigError, match=rf"FMAConfig\.{field}="):
+        FMAConfig(**{field: value})
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"max_speeds": (0.5, math.inf)}, "max_speeds"),
+        ({"template_radii": (1.0, math.nan)}, "template_radii"),
+        ({"adversary_init_distance": (5.0, math.inf)}, "adversary_init_distance"),
+    ],
+)
+def test_non_finite_entries_are_refused_naming_the_field(changes: dict, field: str) -> None:
+    with pytest.raises(ConfigError, match=rf"FMAConfig\.{field}="):
+        FMAConfig(**changes)
+
+
+@pytest.mark.parametrize(
+    ("changes", "named"),
+    [
+        ({"accel_gain": 1e21}, "accel_gain"),  # froze the agents: the speed clip overflowed
+        ({"mass": 1e-20}, "mass"),  # the same per-step velocity change, 4e19 m/s
+        ({"contacts": True, "contact_force": 1e13}, "contact_force"),
+        ({"contacts": True, "contact_force": 1e11, "agent_radius": 10.0}, "contact_force"),
+        ({"k_e": 1e13}, "k_e"),
+        ({"phi_m": 1e39}, "phi_m"),  # beyond float32: the env's clamp overflowed
+        ({"template_radii": (1.0, 1e20)}, "template_radii"),
+        ({"episode_length": 10**12, "max_speeds": (1e3, 1e3)}, "episode_length"),
+    ],
+)
+def test_magnitudes_that_overflow_float32_are_refused_naming_the_field(
+    changes: dict, named: str
+) -> None:
+    with pytest.raises(ConfigError, match=rf"FMAConfig\.(.*\b)?{named}="):
+        FMAConfig(**changes)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"phi_m": 1e9},  # docs/benchmarks.md trains "without the cap" this way
+        {"accel_gain": 1e4, "dt": 1e-3, "mass": 1e-3},  # 1e4 m/s per step: bang-bang, not broken
+        {"contacts": True, "contact_force": 1e5, "agent_radius": 0.2},
+        {"episode_length": 10**6, "dt": 1.0, "max_speeds": (10.0, 20.0)},
+        {"comm_range": 1e6, "target_radius": 1e6, "evasion_radius": 0.0, "k_a": 0.0},
+    ],
+)
+def test_large_but_sane_values_are_accepted(changes: dict) -> None:
+    FMAConfig(**changes)
+
+
+def test_a_single_agent_is_refused_naming_num_agents() -> None:
+    with pytest.raises(ConfigError, match=r"FMAConfig\.num_agents=1: .*at least 2"):
+        FMAConfig(**ONE_AGENT)
+
+
+def test_formations_without_teammates_are_refused() -> None:
+    with pytest.raises(ConfigError, match=r"FMAConfig\.formations=\(1,\)"):
+        FMAConfig(**{**ONE_AGENT, "num_agents": 2, "teams": (((0,), (1,)),)})
+
+
+def test_the_smallest_task_builds_and_steps() -> None:
+    config = FMAConfig(
+        num_agents=2,
+        formations=(2, 1),
+        teams=(((0, 1),), ((0,), (1,))),
+        initial_formation=2,
+        template_radii=(0.5, 0.0),
+    )
+    env = FMAEnv(config, num_envs=2, seed=0)
+    r = env.step(torch.ones(2, 2, 2), torch.tensor([[2, 2], [1, 1]]))
+    assert r.obs.team.shape == (2, 2, config.team_obs_dim) and bool(r.reward.total.isfinite().all())
+
+
+def test_the_largest_velocity_change_still_moves_the_agents() -> None:
+    """At the bound (accel_gain dt / mass = MAX_MAGNITUDE) the speed clip stays finite: full
+    thrust moves every agent at its max speed; 1e21 froze them (0/inf in the clip)."""
+    config = FMAConfig(accel_gain=MAX_MAGNITUDE, dt=1.0, adversary_policy="stationary")
+    env = FMAEnv(config, num_envs=2, seed=0)
+    r = env.step(torch.ones(2, 8, 2))
+    speed = r.final_state.v.norm(dim=-1)
+    torch.testing.assert_close(speed, torch.full_like(speed, config.max_speeds[0]))
+
+
+MAPPO_FLOATS = [name for name, hint in typing.get_type_hints(MAPPOConfig).items() if hint is float]
+
+
+@pytest.mark.parametrize("value", [math.inf, -math.inf, math.nan])
+@pytest.mark.parametrize("field", MAPPO_FLOATS)
+def test_mappo_non_finite_numbers_are_refused_naming_the_field(field: str, value: float) -> None:
+    with pytest.raises(ConfigError, match=rf"MAPPOConfig\.{field}="):
+        MAPPOConfig(**{field: value})
+
+
+@pytest.mark.parametrize("value", [-60.0, 100.0])
+def test_mappo_init_log_std_far_outside_float32_is_refused(value: float) -> None:
+    with pytest.raises(ConfigError, match=r"MAPPOConfig\.init_log_std="):
+        MAPPOConfig(init_log_std=value)

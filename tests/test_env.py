@@ -6,7 +6,19 @@ import pytest
 import torch
 
 from iamappo.env import FMAConfig, FMAEnv
-from iamappo.hierarchy.rollout import heuristic_policy, random_policy, rollout
+from iamappo.env.core import (
+    EVENTS,
+    OWN_DIM,
+    OWN_P,
+    OWN_PE,
+    OWN_PV,
+    OWN_V,
+    SLOT_DIM,
+    TERMS,
+    initial_state,
+    observe,
+)
+from iamappo.hierarchy.rollout import Episode, heuristic_policy, random_policy, rollout
 from iamappo.hierarchy.rules import central_rule, fixed_rule
 
 
@@ -145,23 +157,26 @@ def test_observe_team_reshapes_for_a_chosen_pattern() -> None:
     assert torch.equal(team, env.obs.team) and torch.equal(mask, env.obs.team_mask)
     four = torch.full((3, 8), 4)
     team, mask = env.observe_team(four)
-    assert not bool(mask[..., 3:].any()) and bool((team[..., 6 + 4 * 3 :] == 0).all())
+    assert not bool(mask[..., 3:].any()) and bool((team[..., OWN_DIM + SLOT_DIM * 3 :] == 0).all())
     # agent 0's teammates in F4 are agents 1, 2, 3 (all within 2 m in the initial F8)
-    torch.testing.assert_close(team[:, 0, 6:10], env.obs.local[:, 0, 6:10])
+    first_slot = slice(OWN_DIM, OWN_DIM + SLOT_DIM)
+    torch.testing.assert_close(team[:, 0, first_slot], env.obs.local[:, 0, first_slot])
 
 
 def test_heuristic_beats_random_actions_by_a_wide_margin() -> None:
     env = FMAEnv(num_envs=16, seed=0)
-    scripted = rollout(env, heuristic_policy, central_rule, seed=0).returns[:, 0].mean()
-    rand = rollout(env, random_policy, central_rule, seed=0).returns[:, 0].mean()
+    scripted = rollout(env, heuristic_policy, central_rule, seed=0).return_of("R").mean()
+    rand = rollout(env, random_policy, central_rule, seed=0).return_of("R").mean()
     assert rand < -1000  # random accelerations get caught and break formation
     assert scripted > 0.05 * rand  # at least 20x smaller penalty
 
 
 def test_splitting_by_the_central_rule_avoids_collisions_that_F8_suffers() -> None:
     env = FMAEnv(num_envs=16, seed=0)
-    held = rollout(env, heuristic_policy, fixed_rule(8), seed=0).event_totals[:, 0].float()
-    split = rollout(env, heuristic_policy, central_rule, seed=0).event_totals[:, 0].float()
+    collisions = EVENTS.index("collisions")
+    held = rollout(env, heuristic_policy, fixed_rule(8), seed=0).event_totals[:, collisions]
+    split = rollout(env, heuristic_policy, central_rule, seed=0).event_totals[:, collisions]
+    held, split = held.float(), split.float()
     assert held.mean() > 20  # held in slow F8 the pursuer (0.6 m/s > 0.5 m/s) catches it
     assert split.mean() < 0.2 * held.mean()
 
@@ -175,3 +190,95 @@ def test_cuda_matches_cpu() -> None:
     a, b = cpu.step(action), cuda.step(action.cuda())
     torch.testing.assert_close(b.obs.team.cpu(), a.obs.team)
     torch.testing.assert_close(b.reward.total.cpu(), a.reward.total)
+
+
+def test_observation_slices_name_the_layout() -> None:
+    config = FMAConfig()
+    env = FMAEnv(config, num_envs=3, seed=4)
+    state, obs = env.state, env.obs
+    for view in (obs.own, obs.local, obs.team):
+        assert torch.equal(view[..., OWN_P], state.p) and torch.equal(view[..., OWN_V], state.v)
+        assert torch.equal(view[..., OWN_PV], torch.cat([state.p, state.v], -1))
+        assert torch.equal(view[..., OWN_PE], state.p_e.unsqueeze(1).expand(3, 8, 2))
+    assert obs.own.shape[-1] == OWN_DIM == config.own_obs_dim
+    assert obs.local.shape[-1] == OWN_DIM + SLOT_DIM * 7 == config.local_obs_dim
+    assert obs.team.shape[-1] == OWN_DIM + SLOT_DIM * config.max_teammates == config.team_obs_dim
+    # slot 0 of agent 1 holds agent 0 where it is heard: (p_0, v_0) at OWN_PV within the slot
+    slot = obs.local[:, 1, OWN_DIM : OWN_DIM + SLOT_DIM]
+    heard = obs.local_mask[:, 1, 0].unsqueeze(-1)
+    assert torch.equal(slot[..., OWN_P], state.p[:, 0] * heard)
+    assert torch.equal(slot[..., OWN_V], state.v[:, 0] * heard)
+
+
+def test_reward_terms_and_events_are_named_in_one_order() -> None:
+    env = FMAEnv(num_envs=4, seed=2)
+    gen = torch.Generator().manual_seed(0)
+    r = env.step(torch.rand(4, 8, 2, generator=gen) * 2 - 1, torch.full((4, 8), 4))
+    terms, events = r.reward, r.events
+    fields = (terms.formation, terms.area, terms.evasion, terms.alternative)
+    assert TERMS == ("R_f", "R_a", "R_e", "R_at")
+    assert torch.equal(terms.stacked(), torch.stack(fields, -1))
+    for k, name in enumerate(TERMS):
+        assert torch.equal(terms.term(name), fields[k])
+        assert torch.equal(terms.share(name), terms.agent[..., k])
+    assert torch.equal(terms.paper_share(), terms.agent[..., :3].sum(-1))  # bit-identical
+    torch.testing.assert_close(terms.paper_share().sum(-1), terms.total)
+    assert torch.equal(events.stacked(), torch.stack([getattr(events, e) for e in EVENTS], -1))
+    # a fresh state's sums are zero, so after one step they are the step's terms and events
+    assert torch.equal(r.final_state.episode_terms, terms.stacked())
+    assert torch.equal(r.final_state.episode_events, events.stacked().float())
+    with pytest.raises(ValueError, match="R_x"):
+        terms.share("R_x")
+
+
+def test_episode_records_name_their_columns() -> None:
+    episode = rollout(FMAEnv(FMAConfig(episode_length=5), num_envs=2), random_policy, 4, seed=1)
+    assert Episode.REWARD_NAMES[0] == "R" and Episode.REWARD_NAMES[1:] == TERMS
+    assert Episode.EVENT_NAMES == EVENTS
+    for k, name in enumerate(Episode.REWARD_NAMES):
+        assert torch.equal(episode.reward_of(name), episode.reward[..., k])
+        assert torch.equal(episode.return_of(name), episode.returns[:, k])
+    with pytest.raises(ValueError, match="collisions"):
+        episode.reward_of("collisions")
+
+
+def test_initial_state_has_one_sum_per_name() -> None:
+    config = FMAConfig()
+    env = FMAEnv(config, num_envs=2)
+    state = initial_state(config, env.tables, 2, torch.Generator().manual_seed(0))
+    assert state.episode_terms.shape == (2, len(TERMS))
+    assert state.episode_events.shape == (2, len(EVENTS))
+    assert torch.equal(observe(config, env.tables, state).own[..., OWN_P], state.p)
+
+
+def _tensors(*records: object) -> list[torch.Tensor]:
+    """Every tensor field of the given dataclass records (states, observations, rewards)."""
+    return [t for r in records for t in vars(r).values() if isinstance(t, torch.Tensor)]
+
+
+@pytest.mark.parametrize("episode_length", [1, 200], ids=["autoreset", "mid-episode"])
+def test_an_action_on_the_autograd_graph_leaves_no_graph_in_the_env(episode_length: int) -> None:
+    env = FMAEnv(FMAConfig(episode_length=episode_length), num_envs=2, seed=0)
+    weights = torch.full((2, 8, 2), 0.3, requires_grad=True)
+    r = env.step(weights * 2)  # a policy's output: requires grad and has a grad_fn
+    held = _tensors(env.state, env.obs, r.final_state, r.final_obs, r.reward, r.events)
+    assert held and not any(t.requires_grad or t.grad_fn is not None for t in held)
+    r = env.step(weights * 2)  # and the next step does not hang on the first one's graph
+    assert not any(t.requires_grad for t in _tensors(env.state, env.obs, r.reward))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16])
+def test_an_action_of_another_float_dtype_is_cast_to_the_envs(dtype: torch.dtype) -> None:
+    cast, native = FMAEnv(num_envs=2, seed=0), FMAEnv(num_envs=2, seed=0)
+    action = (torch.rand(2, 8, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1).to(dtype)
+    for _ in range(3):
+        a, b = cast.step(action), native.step(action.float())
+    floats = [t for t in _tensors(cast.state, cast.obs, a.reward) if t.is_floating_point()]
+    assert floats and all(t.dtype == torch.float32 for t in floats)
+    for x, y in zip(
+        _tensors(cast.state, cast.obs, a.reward),
+        _tensors(native.state, native.obs, b.reward),
+        strict=True,
+    ):
+        assert torch.equal(x, y)  # the same step as the action cast by the caller, bit for bit
+    assert cast.dtype == torch.float32

@@ -5,7 +5,8 @@ import pytest
 import torch
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from iamappo.env import FMAConfig, FMAEnv, parallel_env
+from iamappo.env import EVENTS, TERMS, FMAConfig, FMAEnv
+from iamappo.hierarchy import parallel_env
 
 
 @pytest.mark.parametrize("division", ["central", 8, 4, "random"])
@@ -31,6 +32,9 @@ def test_observations_are_the_batched_envs_team_layout() -> None:
     assert infos["agent_0"]["reward_terms"]["R_at"] == pytest.approx(
         float(result.reward.alternative[0])
     )
+    assert tuple(infos["agent_0"]["reward_terms"]) == ("R", *TERMS)
+    assert tuple(infos["agent_0"]["events"]) == EVENTS
+    assert infos["agent_0"]["events"]["switches"] == int(result.events.switches[0])
 
 
 def test_episode_ends_after_T_steps_and_renders() -> None:
@@ -52,3 +56,44 @@ def test_missing_actions_are_an_error() -> None:
     env.reset(seed=0)
     with pytest.raises(ValueError, match="no action for"):
         env.step({"agent_0": np.zeros(2)})
+
+
+def _zeros(env) -> dict[str, np.ndarray]:
+    return {a: np.zeros(2, np.float32) for a in env.possible_agents}
+
+
+def test_step_and_state_before_reset_are_clear_errors() -> None:
+    env = parallel_env()
+    with pytest.raises(RuntimeError, match=r"no episode yet: call reset\(\) first"):
+        env.step(_zeros(env))
+    with pytest.raises(RuntimeError, match=r"no episode yet: call reset\(\) first"):
+        env.state()
+
+
+@pytest.mark.parametrize("actions", ["none", "all"])
+def test_step_after_the_episode_ends_is_a_clear_error(actions: str) -> None:
+    env = parallel_env(FMAConfig(episode_length=2))
+    env.reset(seed=0)
+    env.step(_zeros(env))
+    env.step(_zeros(env))
+    assert env.agents == []
+    with pytest.raises(RuntimeError, match=r"the episode ended .*call reset\(\)"):
+        env.step({} if actions == "none" else _zeros(env))
+    obs, _ = env.reset(seed=0)  # reset starts the next episode as usual
+    assert env.agents == env.possible_agents and set(obs) == set(env.agents)
+    env.step(_zeros(env))
+
+
+def test_state_after_the_episode_ends_is_its_final_state() -> None:
+    env = parallel_env(FMAConfig(episode_length=2))
+    env.reset(seed=0)
+    env.step(_zeros(env))
+    obs, *_ = env.step(_zeros(env))
+    state = env.state()
+    n = env.config.num_agents
+    for i, agent in enumerate(env.possible_agents):  # the state the last observations came from
+        np.testing.assert_array_equal(obs[agent][:4], state[4 * i : 4 * i + 4])
+        np.testing.assert_array_equal(obs[agent][4:6], state[4 * n : 4 * n + 2])
+    with pytest.raises(RuntimeError):
+        env.step(_zeros(env))
+    np.testing.assert_array_equal(env.state(), state)  # a refused step moves nothing

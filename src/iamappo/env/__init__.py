@@ -1,13 +1,21 @@
-"""The FMA environment: config, batched tensor env, PettingZoo view, adversaries, heuristic."""
+"""The FMA environment: config, batched tensor env, adversaries, heuristic, drawing.
 
+Reward terms, events and observation slices have names in :mod:`iamappo.env.core` (``TERMS``,
+``EVENTS``, ``OWN_P`` ...). The PettingZoo view of one episode under a division rule is
+``iamappo.hierarchy.parallel_env``.
+"""
+
+from iamappo.common.errors import ConfigError
 from iamappo.env.adversary import ADVERSARY_POLICIES, register_adversary
-from iamappo.env.config import ConfigError, FMAConfig
-from iamappo.env.core import Events, FMAState, Observation, RewardTerms, Tables
+from iamappo.env.config import FMAConfig
+from iamappo.env.core import EVENTS, TERMS, Events, FMAState, Observation, RewardTerms, Tables
 from iamappo.env.fma import FMAEnv, StepResult
 from iamappo.env.heuristic import heuristic_action
 
 __all__ = [
     "ADVERSARY_POLICIES",
+    "EVENTS",
+    "TERMS",
     "ConfigError",
     "Events",
     "FMAConfig",
@@ -18,13 +26,5 @@ __all__ = [
     "StepResult",
     "Tables",
     "heuristic_action",
-    "parallel_env",
     "register_adversary",
 ]
-
-
-def parallel_env(*args, **kwargs):
-    """A PettingZoo ``ParallelEnv`` of one FMA episode (see ``FMAParallelEnv``'s arguments)."""
-    from iamappo.hierarchy.pettingzoo import FMAParallelEnv
-
-    return FMAParallelEnv(*args, **kwargs)

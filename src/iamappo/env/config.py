@@ -3,16 +3,25 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
-from collections.abc import Mapping
-from pathlib import Path
+import typing
 
-import yaml
-
-from iamappo.common.config import ConfigBase, ConfigError
+from iamappo.common.config import ConfigBase
+from iamappo.common.errors import ConfigError
+from iamappo.env.adversary import ADVERSARY_POLICIES
 
 Team = tuple[int, ...]
+
+MAX_MAGNITUDE = 1e12
+"""Largest magnitude accepted for any number of the task, in its SI unit (m, m/s, s, kg, N,
+reward per agent-step), and for two derived ones: the per-step velocity change at full thrust
+and the distance an episode can cover. The task's own values lie in 1e-3..1e2. The env runs in
+float32, where squares of lengths and speeds overflow to inf beyond about 1.8e19: the speed
+clip then divides by an infinite speed and the agents freeze (``accel_gain=1e21`` did that),
+and distances and penalties become inf or NaN. 1e12 keeps every square and every sum over
+agents of one step below 1e30, far from float32's 3.4e38, and refuses nothing a task needs."""
 
 
 def _default_teams() -> tuple[tuple[Team, ...], ...]:
@@ -88,17 +97,6 @@ class FMAConfig(ConfigBase):
     adversary_init_distance: tuple[float, float] = (5.0, 7.0)
     """The adversary starts at a uniform angle, [min, max) metres from the swarm centre."""
 
-    def __post_init__(self) -> None:
-        for name in ("formations", "max_speeds", "template_radii", "adversary_init_distance"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
-        object.__setattr__(
-            self, "division_intervals", tuple(tuple(iv) for iv in self.division_intervals)
-        )
-        object.__setattr__(
-            self, "teams", tuple(tuple(tuple(g) for g in groups) for groups in self.teams)
-        )
-        self._validate()
-
     # ---- derived sizes ----
     @property
     def num_formations(self) -> int:
@@ -111,34 +109,29 @@ class FMAConfig(ConfigBase):
 
     @property
     def own_obs_dim(self) -> int:
-        """o_i^- = [p_i, v_i, p_e]."""
-        return 6
+        """o_i^- = [p_i, v_i, p_e] (the layout constants live in :mod:`iamappo.env.core`)."""
+        from iamappo.env.core import OWN_DIM  # core imports this module: import at call time
+
+        return OWN_DIM
 
     @property
     def local_obs_dim(self) -> int:
         """o_i = [o_i^-, (p_j, v_j) for every other agent j], zeroed where j is out of range."""
-        return self.own_obs_dim + 4 * (self.num_agents - 1)
+        from iamappo.env.core import SLOT_DIM
+
+        return self.own_obs_dim + SLOT_DIM * (self.num_agents - 1)
 
     @property
     def team_obs_dim(self) -> int:
         """h'_i = [o_i^-, (p_j, v_j) for each teammate], zero-padded to ``max_teammates`` slots."""
-        return self.own_obs_dim + 4 * self.max_teammates
+        from iamappo.env.core import SLOT_DIM
+
+        return self.own_obs_dim + SLOT_DIM * self.max_teammates
 
     @property
     def state_dim(self) -> int:
         """s = [(p_i, v_i) for every agent, p_e, v_e]."""
         return 4 * self.num_agents + 4
-
-    # ---- I/O ----
-    def to_yaml(self, path: str | Path) -> None:
-        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
-
-    @classmethod
-    def from_yaml(cls, path: str | Path) -> FMAConfig:
-        data = yaml.safe_load(Path(path).read_text()) or {}
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"{path}: expected a mapping of FMAConfig fields, got {type(data)}")
-        return cls.from_dict(data)
 
     def formation_index(self, size: int) -> int:
         """Index k of formation size ``size`` in ``formations``."""
@@ -147,11 +140,10 @@ class FMAConfig(ConfigBase):
         return self.formations.index(size)
 
     # ---- validation ----
-    def _validate(self) -> None:
-        from iamappo.env.adversary import ADVERSARY_POLICIES
-
+    def validate(self) -> None:
+        """Value checks; the types (ints, floats, nested tuples) are checked by ConfigBase."""
         need = self.need
-        need(self.num_agents >= 1, "num_agents", "must be >= 1")
+        need(self.num_agents >= 2, "num_agents", "the task needs a swarm: at least 2 agents")
         need(len(self.formations) >= 1, "formations", "must list at least one formation size")
         need(
             len(set(self.formations)) == len(self.formations),
@@ -164,6 +156,11 @@ class FMAConfig(ConfigBase):
                 "formations",
                 f"each size must divide num_agents={self.num_agents} (got {c})",
             )
+        need(
+            max(self.formations) >= 2,
+            "formations",
+            "at least one formation must group 2 or more agents (pi_s observes teammates)",
+        )
         per_formation = ("max_speeds", "division_intervals", "template_radii", "teams")
         for name in per_formation:
             need(
@@ -178,11 +175,13 @@ class FMAConfig(ConfigBase):
                 "teams",
                 f"entry {k} must partition agents 0..{self.num_agents - 1} into groups of {c}",
             )
+        self._check_finite()
         for name in ("comm_range", "target_radius", "adversary_speed", "dt", "mass"):
             need(getattr(self, name) > 0, name, "must be > 0")
         for name in ("evasion_radius", "k_f", "k_a", "k_e", "phi_f", "phi_m", "alpha"):
             need(getattr(self, name) >= 0, name, "must be >= 0")
-        for name in ("accel_gain", "init_center_radius", "init_jitter", "agent_radius"):
+        need(self.accel_gain > 0, "accel_gain", "must be > 0 (agents must be able to move)")
+        for name in ("init_center_radius", "init_jitter", "agent_radius"):
             need(getattr(self, name) >= 0, name, "must be >= 0")
         for name in ("contact_force", "contact_margin"):
             need(getattr(self, name) > 0, name, "must be > 0")
@@ -201,14 +200,59 @@ class FMAConfig(ConfigBase):
             "initial_formation",
             f"must be one of formations={self.formations}",
         )
-        lo, hi = self.adversary_init_distance if len(self.adversary_init_distance) == 2 else (1, 0)
+        lo, hi = self.adversary_init_distance
         need(0 <= lo < hi, "adversary_init_distance", "must be [min, max) with 0 <= min < max")
         intervals = sorted(self.division_intervals)
         need(
-            all(len(iv) == 2 and iv[0] < iv[1] for iv in intervals)
+            all(iv[0] < iv[1] for iv in intervals)
             and intervals[0][0] == 0
             and intervals[-1][1] == math.inf
             and all(a[1] == b[0] for a, b in itertools.pairwise(intervals)),
             "division_intervals",
             "the [min, max) intervals must tile [0, inf) without gaps or overlaps",
         )
+        self._check_products()
+
+    def _check_finite(self) -> None:
+        """Every number (but ``division_intervals``, whose top is inf and which its tiling
+        check covers) is finite and within :data:`MAX_MAGNITUDE`."""
+        limit = f"must be finite, of magnitude <= {MAX_MAGNITUDE:g} (env.config.MAX_MAGNITUDE)"
+        for name in _number_fields():
+            values = getattr(self, name)
+            values = values if isinstance(values, tuple) else (values,)
+            self.need(all(abs(x) <= MAX_MAGNITUDE for x in values), name, limit)
+
+    def _check_products(self) -> None:
+        """The velocity change at full thrust and the distance one episode can cover are
+        within :data:`MAX_MAGNITUDE` (signs are checked before: dt, mass, speeds > 0)."""
+        push = self.accel_gain  # the largest force on an agent (N); contacts add theirs
+        named = ["accel_gain", "dt", "mass"]
+        if self.contacts:  # MPE's soft push peaks at 2 r + margin ln 2 per other agent
+            overlap = 2 * self.agent_radius + self.contact_margin * math.log(2)
+            push += (self.num_agents - 1) * self.contact_force * overlap
+            named += ["contact_force", "agent_radius", "contact_margin"]
+        change = push * self.dt / self.mass
+        if not change <= MAX_MAGNITUDE:
+            raise ConfigError(
+                f"{self._values(named)}: the velocity change at full thrust, force * dt / mass "
+                f"= {change:.3g} m/s per step, must be <= {MAX_MAGNITUDE:g}: beyond ~1e19 "
+                "float32 overflows in the speed clip and the agents freeze"
+            )
+        reach = self.episode_length * self.dt * max(*self.max_speeds, self.adversary_speed)
+        if not reach <= MAX_MAGNITUDE:
+            raise ConfigError(
+                f"{self._values(['episode_length', 'dt', 'max_speeds', 'adversary_speed'])}: "
+                f"an episode can cover episode_length * dt * top speed = {reach:.3g} m, which "
+                f"must be <= {MAX_MAGNITUDE:g}: beyond ~1e19 m float32 squared distances overflow"
+            )
+
+    def _values(self, names: list[str]) -> str:
+        """``FMAConfig.a=1, b=2``: the fields a derived bound is computed from."""
+        return "FMAConfig." + ", ".join(f"{n}={getattr(self, n)!r}" for n in names)
+
+
+@functools.cache
+def _number_fields() -> tuple[str, ...]:
+    """Fields of :class:`FMAConfig` that hold floats or tuples of floats."""
+    numbers = (float, tuple[float, ...], tuple[float, float])
+    return tuple(n for n, hint in typing.get_type_hints(FMAConfig).items() if hint in numbers)

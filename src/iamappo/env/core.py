@@ -25,6 +25,39 @@ from iamappo.env.geometry import (
 
 T = TypeVar("T")
 
+PAPER_TERMS = ("R_f", "R_a", "R_e")
+"""The terms of the paper's reward R(t) = R_f + R_a + R_e (eq. total rewards)."""
+TERMS = (*PAPER_TERMS, "R_at")
+"""Reward terms by name: the order of ``RewardTerms.agent``'s last axis, of
+``RewardTerms.stacked()`` and of ``FMAState.episode_terms``. R_at (eq. vf) is kept apart from
+R(t) for alternative training."""
+_TERM_FIELDS = ("formation", "area", "evasion", "alternative")
+"""The :class:`RewardTerms` field that holds each of :data:`TERMS`, in order."""
+EVENTS = ("collisions", "disconnections", "out_of_area", "switches")
+"""Event counts by name: the fields of :class:`Events`, the order of ``Events.stacked()`` and of
+``FMAState.episode_events``."""
+
+# ---- observation layout: o_i^- = [p_i, v_i, p_e] leads o_i and h'_i, then 4-float slots ----
+OWN_P = slice(0, 2)
+"""p_i (m) in o_i^-, o_i and h'_i; also (p_j) within a neighbour or teammate slot."""
+OWN_V = slice(2, 4)
+"""v_i (m/s) in o_i^-, o_i and h'_i; also (v_j) within a slot."""
+OWN_PV = slice(0, 4)
+"""(p_i, v_i); also a whole slot (p_j, v_j)."""
+OWN_PE = slice(4, 6)
+"""p_e (m), the sensed adversary position, in o_i^-, o_i and h'_i."""
+OWN_DIM = 6
+"""Width of o_i^-; the other agents' slots of o_i and h'_i start here."""
+SLOT_DIM = 4
+"""Width of one other agent's slot (p_j, v_j) in o_i and h'_i."""
+
+
+def _term_index(name: str) -> int:
+    """Position of reward term ``name`` in :data:`TERMS`; ValueError naming the valid ones."""
+    if name not in TERMS:
+        raise ValueError(f"reward term {name!r}: expected one of {TERMS}")
+    return TERMS.index(name)
+
 
 def _map(fn, *items: T) -> T:
     """Apply ``fn`` field-wise across dataclasses of tensors of one type."""
@@ -54,10 +87,8 @@ class FMAState:
     pattern: torch.Tensor  # [B, N] long, formation size each agent held in the last step
     t: torch.Tensor  # [B] long, steps taken in the current episode
     episode_return: torch.Tensor  # [B] sum of R(t) so far this episode
-    episode_terms: torch.Tensor  # [B, 4] sums of (R_f, R_a, R_e, R_at) so far
-    episode_events: (
-        torch.Tensor
-    )  # [B, 4] sums of (collisions, disconnections, out_of_area, switches)
+    episode_terms: torch.Tensor  # [B, len(TERMS)] sums of the TERMS so far
+    episode_events: torch.Tensor  # [B, len(EVENTS)] sums of the EVENTS so far
     episode_neighbours: torch.Tensor  # [B] sum over steps and agents of |xi_i(t)|
 
 
@@ -65,12 +96,12 @@ class FMAState:
 class Observation:
     """What the agents and the critic see of a state."""
 
-    own: torch.Tensor  # [B, N, 6] o_i^- = [p_i, v_i, p_e]
-    local: (
-        torch.Tensor
-    )  # [B, N, 6 + 4(N-1)] o_i: own + (p_j, v_j) of all j != i, zero if j not in xi_i
+    own: torch.Tensor  # [B, N, OWN_DIM] o_i^- = [p_i, v_i, p_e] (OWN_P, OWN_V, OWN_PE)
+    local: torch.Tensor  # [B, N, OWN_DIM + SLOT_DIM (N-1)] o_i: own + (p_j, v_j) of all j != i,
+    #                      zero if j not in xi_i
     local_mask: torch.Tensor  # [B, N, N-1] bool, slot j of o_i holds a neighbour
-    team: torch.Tensor  # [B, N, 6 + 4S] h'_i: own + (p_j, v_j) of teammates, zero if out of range
+    team: torch.Tensor  # [B, N, OWN_DIM + SLOT_DIM S] h'_i: own + (p_j, v_j) of teammates, zero
+    #                     if out of range
     team_mask: torch.Tensor  # [B, N, S] bool, teammate slot holds a teammate within delta_com
     team_lost: torch.Tensor  # [B, N, S] bool, teammate exists but is beyond delta_com (zeroed)
     state: torch.Tensor  # [B, 4N + 4] global state s = [(p_i, v_i)_i, p_e, v_e]
@@ -86,7 +117,23 @@ class RewardTerms:
     area: torch.Tensor  # [B] R_a
     evasion: torch.Tensor  # [B] R_e
     alternative: torch.Tensor  # [B] R_at, eq. (vf)
-    agent: torch.Tensor  # [B, N, 4] each agent's share of (R_f, R_a, R_e, R_at); sums to them
+    agent: torch.Tensor  # [B, N, len(TERMS)] each agent's share of the TERMS; sums to them
+
+    def term(self, name: str) -> torch.Tensor:
+        """The term ``name`` of :data:`TERMS` for the whole swarm, ``[B]``."""
+        return getattr(self, _TERM_FIELDS[_term_index(name)])
+
+    def stacked(self) -> torch.Tensor:
+        """``[B, len(TERMS)]``: the swarm's terms in :data:`TERMS` order."""
+        return torch.stack([getattr(self, f) for f in _TERM_FIELDS], dim=-1)
+
+    def share(self, name: str) -> torch.Tensor:
+        """Each agent's share ``[B, N]`` of the term ``name`` of :data:`TERMS`."""
+        return self.agent[..., _term_index(name)]
+
+    def paper_share(self) -> torch.Tensor:
+        """Each agent's share ``[B, N]`` of R(t) = R_f + R_a + R_e (:data:`PAPER_TERMS`)."""
+        return self.agent[..., : len(PAPER_TERMS)].sum(-1)
 
 
 @dataclasses.dataclass
@@ -97,6 +144,10 @@ class Events:
     disconnections: torch.Tensor  # [B] (agent, teammate) slots with the teammate out of delta_com
     out_of_area: torch.Tensor  # [B] agents with ||p_i|| > r_T
     switches: torch.Tensor  # [B] agents whose pattern differs from the previous step's
+
+    def stacked(self) -> torch.Tensor:
+        """``[B, len(EVENTS)]``: the counts in :data:`EVENTS` order."""
+        return torch.stack([getattr(self, name) for name in EVENTS], dim=-1)
 
 
 class Tables:
@@ -183,8 +234,8 @@ def initial_state(
         pattern=torch.full((b, n), config.initial_formation, dtype=torch.long, device=dev),
         t=torch.zeros(b, dtype=torch.long, device=dev),
         episode_return=zeros,
-        episode_terms=zeros[:, None].repeat(1, 4),
-        episode_events=zeros[:, None].repeat(1, 4),
+        episode_terms=zeros[:, None].repeat(1, len(TERMS)),
+        episode_events=zeros[:, None].repeat(1, len(EVENTS)),
         episode_neighbours=zeros.clone(),
     )
 
@@ -238,12 +289,12 @@ def observe(
     # [B, N, 34] buffer are several times slower on CPU
     b, n = state.p.shape[:2]
     kidx = tables.pattern_index(state.pattern) if kidx is None else kidx
-    pv = torch.cat([state.p, state.v], dim=-1)  # [B, N, 4]
-    own = torch.cat([pv, state.p_e.unsqueeze(1).expand(b, n, 2)], dim=-1)  # [B, N, 6]
+    pv = torch.cat([state.p, state.v], dim=-1)  # [B, N, SLOT_DIM]
+    own = torch.cat([pv, state.p_e.unsqueeze(1).expand(b, n, 2)], dim=-1)  # [B, N, OWN_DIM]
     neighbours = square_distance(state.p, state.p) < config.comm_range**2
     neighbours.diagonal(dim1=1, dim2=2).fill_(False)
     local_mask = off_diagonal(neighbours)
-    others = off_diagonal(pv.unsqueeze(1).expand(b, n, n, 4))  # [B, N, N-1, 4], j != i
+    others = off_diagonal(pv.unsqueeze(1).expand(b, n, n, SLOT_DIM))  # [B, N, N-1, 4], j != i
     heard = others * local_mask.unsqueeze(-1)
     team, team_mask, team_lost = team_slots(tables, kidx, pv, neighbours)
     return Observation(
@@ -261,7 +312,8 @@ def observe(
 def team_slots(
     tables: Tables, kidx: torch.Tensor, pv: torch.Tensor, neighbours: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Teammates' (p, v) ``[B, N, S, 4]`` under formation indices ``kidx [B, N]``.
+    """Teammates' (p, v) ``[B, N, S, SLOT_DIM]`` under formation indices ``kidx [B, N]``, from
+    every agent's ``pv [B, N, SLOT_DIM]`` and the neighbour matrix ``[B, N, N]``.
 
     Returns (slots, in-range mask, lost mask), the masks ``[B, N, S]``. A slot is *lost* when the
     teammate exists but is beyond delta_com: it is zeroed and counts as a disconnection.
@@ -274,8 +326,8 @@ def team_slots(
     in_range = torch.nn.functional.pad(neighbours, (0, 1)).gather(2, tidx)
     mask = exists & in_range
     rows = (tidx + (torch.arange(b, device=pv.device) * (n + 1)).view(b, 1, 1)).view(-1)
-    pv_pad = torch.nn.functional.pad(pv, (0, 0, 0, 1)).view(-1, 4)  # row N of each env is zero
-    slots = pv_pad.index_select(0, rows).view(b, n, s, 4) * mask.unsqueeze(-1)
+    pv_pad = torch.nn.functional.pad(pv, (0, 0, 0, 1)).view(-1, SLOT_DIM)  # row N of env: zero
+    slots = pv_pad.index_select(0, rows).view(b, n, s, SLOT_DIM) * mask.unsqueeze(-1)
     return slots, mask, exists & ~in_range
 
 
@@ -349,7 +401,7 @@ def rewards_and_events(
         area=r_a,
         evasion=r_e,
         alternative=r_at,
-        agent=torch.stack([agent_f, agent_a, agent_e, agent_at], dim=-1),
+        agent=torch.stack([agent_f, agent_a, agent_e, agent_at], dim=-1),  # TERMS order
     )
     events = Events(
         collisions=collisions,
@@ -384,11 +436,7 @@ def step(
     obs = observe(config, tables, moved, kidx)
     rewards, events = rewards_and_events(config, tables, moved, obs, state.pattern, kidx)
     moved.episode_return = state.episode_return + rewards.total
-    moved.episode_terms = state.episode_terms + torch.stack(
-        [rewards.formation, rewards.area, rewards.evasion, rewards.alternative], dim=-1
-    )
-    moved.episode_events = state.episode_events + torch.stack(
-        [events.collisions, events.disconnections, events.out_of_area, events.switches], dim=-1
-    )
+    moved.episode_terms = state.episode_terms + rewards.stacked()
+    moved.episode_events = state.episode_events + events.stacked()
     moved.episode_neighbours = state.episode_neighbours + obs.neighbours.sum((-1, -2))
     return moved, obs, rewards, events

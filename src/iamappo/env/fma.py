@@ -40,11 +40,15 @@ class FMAEnv:
         index order, zeroed unless j is within delta_com; ``team`` h'_i = own + (p_j, v_j) of
         agent i's teammates under its pattern, zero-padded to max(C)-1 slots and zeroed when out
         of range; ``state`` s for the critic.
-    Action: ``[B, N, 2]`` acceleration per agent, clipped to [-1, 1], times ``accel_gain``.
+    Action: ``[B, N, 2]`` acceleration per agent, clipped to [-1, 1], times ``accel_gain``; any
+        floating dtype, cast to the env's ``dtype``; the step records no autograd graph, so a
+        policy's output can be passed as it is.
     Pattern: ``[B, N]`` formation size c in C each agent holds during the step; it sets the
         agent's max speed and its group {i} U m_i^c.
     Reward: shared, R(t) = R_f + R_a + R_e (eq. total rewards) of the post-step state; R_at
         (eq. vf) is returned apart for alternative training.
+    ``dtype``: the floating dtype of the state and observations, torch's default when the env
+        was built (float32).
     Episode end: truncated after T steps, never terminated. Finished envs reset in place; their
         last observation and statistics stay in ``final_obs`` and ``final_state``.
     """
@@ -66,6 +70,7 @@ class FMAEnv:
         self.tables = Tables(self.config, self.device)
         self.generator = torch.Generator(device=self.device)
         self.reset(seed)
+        self.dtype = self.state.p.dtype
 
     def reset(self, seed: int | None = None) -> Observation:
         """Start B new episodes; ``seed`` re-seeds the env's generator."""
@@ -75,12 +80,19 @@ class FMAEnv:
         self.obs = core.observe(self.config, self.tables, self.state)
         return self.obs
 
+    @torch.no_grad()
     def step(self, action: torch.Tensor, pattern: torch.Tensor | None = None) -> StepResult:
-        """Advance every env by one step; ``pattern=None`` keeps each agent's current pattern."""
+        """Advance every env by one step; ``pattern=None`` keeps each agent's current pattern.
+
+        The step records no autograd graph, so nothing it keeps or returns holds one, whatever
+        its inputs (a policy's output that requires grad included); ``action [B, N, 2]`` is
+        cast to :attr:`dtype` (a float32 action is used as it is).
+        """
         pattern = self.state.pattern if pattern is None else pattern
         if self.check_inputs:
             self._check_action(action)
             self._check_pattern(pattern)
+        action = action.to(self.dtype)
         state, obs, reward, events = core.step(
             self.config, self.tables, self.state, action, pattern
         )
@@ -105,7 +117,8 @@ class FMAEnv:
         )
 
     def observe_team(self, pattern: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The pi_s input h'_i ``[B, N, 6+4S]`` and its slot mask if agents chose ``pattern``.
+        """pi_s's input h'_i ``[B, N, OWN_DIM + SLOT_DIM S]`` and its slot mask ``[B, N, S]``
+        if agents chose ``pattern [B, N]``.
 
         Division rules decide the pattern after observing; this reshapes the current
         observation for their choice (paper: observation reshape).

@@ -11,6 +11,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from iamappo.env.config import FMAConfig
+from iamappo.env.core import EVENTS, TERMS, FMAState, Observation
 from iamappo.env.fma import FMAEnv
 from iamappo.hierarchy.rules import DivisionRule, make_rule
 
@@ -22,7 +23,13 @@ class FMAParallelEnv(ParallelEnv):
     observes h'_i, its own info and its teammates' under that pattern (``team_obs_dim`` floats).
     Actions are 2-D accelerations in Box(-1, 1). Every agent receives the shared reward R(t).
     The episode is truncated after T steps. ``infos[agent]`` holds the agent's pattern for the
-    next step, its neighbour count and the step's reward terms and events.
+    next step, its neighbour count, and after a step ``reward_terms`` (``"R"`` and each of
+    ``iamappo.env.core.TERMS``) and ``events`` (each of ``iamappo.env.core.EVENTS``).
+
+    PettingZoo's order, enforced: :meth:`reset` first (``step`` and ``state`` before it raise
+    RuntimeError); once the episode ends ``agents`` is empty and ``step`` raises RuntimeError
+    until the next ``reset``, while ``state`` and ``render`` show the ended episode's final
+    state. Nothing resets behind the caller's back.
 
     Args:
         config: task parameters (default: the paper's).
@@ -52,6 +59,8 @@ class FMAParallelEnv(ParallelEnv):
         self.possible_agents = [f"agent_{i}" for i in range(self.config.num_agents)]
         self.agents: list[str] = []
         self._env = FMAEnv(self.config, num_envs=1, device=device)
+        self._started = False
+        self._final: tuple[FMAState, Observation] | None = None  # where the episode ended
         self.state_space = spaces.Box(-np.inf, np.inf, (self.config.state_dim,), np.float32)
 
     @functools.cache  # noqa: B019 (PettingZoo wants the same object for an agent)
@@ -66,11 +75,19 @@ class FMAParallelEnv(ParallelEnv):
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         self._env.reset(seed)
+        self._started, self._final = True, None
         self.agents = list(self.possible_agents)
         self._pattern = self.division(self._env)
         return self._observe(), self._infos(self._env.obs.neighbours[0].sum(-1), {})
 
     def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
+        self._need_episode("step")
+        if self._final is not None:
+            raise RuntimeError(
+                f"FMAParallelEnv.step: the episode ended (truncated after "
+                f"episode_length={self.config.episode_length} steps); call reset() to start "
+                "a new one"
+            )
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"actions: no action for {missing}")
@@ -81,22 +98,11 @@ class FMAParallelEnv(ParallelEnv):
         result = self._env.step(action, self._pattern)
         done = bool(result.done[0])
         reward = float(result.reward.total[0])
-        terms = {
-            "R": reward,
-            "R_f": float(result.reward.formation[0]),
-            "R_a": float(result.reward.area[0]),
-            "R_e": float(result.reward.evasion[0]),
-            "R_at": float(result.reward.alternative[0]),
-        }
-        events = {
-            "collisions": int(result.events.collisions[0]),
-            "disconnections": int(result.events.disconnections[0]),
-            "out_of_area": int(result.events.out_of_area[0]),
-            "switches": int(result.events.switches[0]),
-        }
+        terms = {"R": reward} | {name: float(result.reward.term(name)[0]) for name in TERMS}
+        events = {name: int(getattr(result.events, name)[0]) for name in EVENTS}
         if done:
             obs = self._to_numpy(result.final_obs.team)
-            self._last = (result.final_state, result.final_obs)
+            self._final = (result.final_state, result.final_obs)
         else:
             self._pattern = self.division(self._env)
             obs = self._observe()
@@ -110,21 +116,28 @@ class FMAParallelEnv(ParallelEnv):
         return obs, rewards, terminated, truncated, infos
 
     def state(self) -> np.ndarray:
-        """Global state s ``[4N + 4]``."""
-        return self._env.obs.state[0].cpu().numpy()
+        """Global state s ``[4N + 4]``; after the episode ended, its final state."""
+        self._need_episode("state")
+        obs = self._env.obs if self._final is None else self._final[1]
+        return obs.state[0].cpu().numpy()
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        if not self.agents and hasattr(self, "_last"):
+        self._need_episode("render")
+        if self._final is not None:
             from iamappo.env.draw import render_frame
 
-            state, obs = self._last
+            state, obs = self._final
             return render_frame(self.config, self._env.tables, state, obs.neighbours)
         return self._env.render()
 
     def close(self) -> None:
         return None
+
+    def _need_episode(self, what: str) -> None:
+        if not self._started:
+            raise RuntimeError(f"FMAParallelEnv.{what}: no episode yet: call reset() first")
 
     def _observe(self) -> dict[str, np.ndarray]:
         team, _ = self._env.observe_team(self._pattern)

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 
 import torch
 
-from iamappo.env.core import FMAState
+from iamappo.common.networks import GaussianActor
+from iamappo.common.stats import mean_ci95
+from iamappo.env.config import FMAConfig
+from iamappo.env.core import EVENTS, TERMS, FMAState
 from iamappo.env.fma import FMAEnv
+from iamappo.env.heuristic import heuristic_action
 from iamappo.hierarchy import comm
 from iamappo.hierarchy.rules import DivisionRule, make_rule
 
@@ -20,32 +25,48 @@ Policy = Callable[[FMAEnv, torch.Tensor], torch.Tensor]
 class Episode:
     """Per-step records of one episode of B envs (T steps)."""
 
-    reward: torch.Tensor  # [T, B, 5] R, R_f, R_a, R_e, R_at
-    events: torch.Tensor  # [T, B, 4] collisions, disconnections, out_of_area, switches
+    reward: torch.Tensor  # [T, B, len(REWARD_NAMES)] R, then the TERMS (R_f, R_a, R_e, R_at)
+    events: torch.Tensor  # [T, B, len(EVENTS)] the EVENTS (collisions, disconnections, ...)
     pattern: torch.Tensor  # [T, B, N] pattern each agent held in step t
     neighbour_count: torch.Tensor  # [T, B, N] |xi_i(t)| after step t
     bits: torch.Tensor  # [T, B, 2] float64 up-link, down-link bits of the division in step t
     states: list[FMAState]  # T+1 states (initial, then after each step) if recorded, else []
     neighbours: list[torch.Tensor]  # T+1 neighbour matrices [B, N, N] if recorded, else []
 
-    REWARD_NAMES = ("R", "R_f", "R_a", "R_e", "R_at")
-    EVENT_NAMES = ("collisions", "disconnections", "out_of_area", "switches")
+    REWARD_NAMES = ("R", *TERMS)
+    """The order of ``reward``'s last axis: R(t), then :data:`~iamappo.env.core.TERMS`."""
+    EVENT_NAMES = EVENTS
+    """The order of ``events``' last axis: :data:`~iamappo.env.core.EVENTS`."""
 
     @property
     def returns(self) -> torch.Tensor:
-        """``[B, 5]`` per-episode sums of R, R_f, R_a, R_e, R_at."""
+        """``[B, len(REWARD_NAMES)]`` per-episode sums of R and its terms."""
         return self.reward.sum(0)
 
     @property
     def event_totals(self) -> torch.Tensor:
-        """``[B, 4]`` per-episode event counts."""
+        """``[B, len(EVENT_NAMES)]`` per-episode event counts."""
         return self.events.sum(0)
+
+    def reward_of(self, name: str) -> torch.Tensor:
+        """``[T, B]`` per-step values of ``name``, one of :attr:`REWARD_NAMES`."""
+        return self.reward[..., _position(self.REWARD_NAMES, name, "reward")]
+
+    def return_of(self, name: str) -> torch.Tensor:
+        """``[B]`` per-episode sums of ``name``, one of :attr:`REWARD_NAMES`."""
+        return self.returns[:, _position(self.REWARD_NAMES, name, "reward")]
 
     @property
     def communication(self) -> comm.Bits:
         """Per-episode bits ``[B]`` (up, down) of the division rule, summed over the T steps."""
         up, down = self.bits.sum(0).unbind(-1)
         return comm.Bits(up=up, down=down)
+
+
+def _position(names: tuple[str, ...], name: str, what: str) -> int:
+    if name not in names:
+        raise ValueError(f"{what} {name!r}: expected one of {names}")
+    return names.index(name)
 
 
 def rollout(
@@ -72,9 +93,8 @@ def rollout(
         bits.append(torch.stack([cost.up, cost.down], -1))
         result = env.step(policy(env, pattern), pattern)
         r = result.reward
-        rewards.append(torch.stack([r.total, r.formation, r.area, r.evasion, r.alternative], -1))
-        e = result.events
-        events.append(torch.stack([e.collisions, e.disconnections, e.out_of_area, e.switches], -1))
+        rewards.append(torch.stack([r.total, *(r.term(name) for name in TERMS)], -1))
+        events.append(result.events.stacked())
         patterns.append(pattern)
         counts.append(result.neighbour_count)
         if record:
@@ -91,10 +111,45 @@ def rollout(
     )
 
 
+def actor_policy(actor: GaussianActor) -> Policy:
+    """The deterministic (mean) action of ``actor`` on h'_i under the chosen pattern."""
+
+    def policy(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return actor(env.observe_team(pattern)[0])
+
+    return policy
+
+
+def summarise(episode: Episode) -> dict[str, float]:
+    """Per-episode means of R and its terms, R's 95 % CI half-width, the events, and
+    ``formation_ok``: the fraction of steps with R_f = 0 (every group within phi_f)."""
+    returns = episode.returns
+    out = {name: float(returns[:, k].mean()) for k, name in enumerate(Episode.REWARD_NAMES)}
+    e = returns.shape[0]
+    out["R_ci95"] = mean_ci95(episode.return_of("R"))[1] if e > 1 else math.nan
+    events = episode.event_totals.float()
+    out |= {name: float(events[:, k].mean()) for k, name in enumerate(Episode.EVENT_NAMES)}
+    out["formation_ok"] = float((episode.reward_of("R_f") == 0).float().mean())
+    out["episodes"] = e
+    return out
+
+
+def evaluate_policy(
+    env_config: FMAConfig,
+    policy: Policy,
+    division: DivisionRule | Callable[[FMAEnv], torch.Tensor],
+    episodes: int,
+    seed: int,
+    device: str = "cpu",
+) -> dict[str, float]:
+    """Run ``episodes`` seeded episodes in one batch and :func:`summarise` them."""
+    env = FMAEnv(env_config, num_envs=episodes, device=device, seed=seed)
+    return summarise(rollout(env, policy, division, seed=seed))
+
+
 def heuristic_policy(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
     """The scripted controller of :mod:`iamappo.env.heuristic` as a :data:`Policy`."""
-    from iamappo.env.heuristic import heuristic_action
-
     return heuristic_action(env.config, env.tables, env.state, pattern)
 
 

@@ -16,14 +16,14 @@ from __future__ import annotations
 import abc
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
 
-from iamappo.common.networks import MLP, RunningMeanStd
-from iamappo.env.core import FMAState, Tables, off_diagonal
+from iamappo.common.networks import MLP, RunningMeanStd, check_spec, load_state
+from iamappo.env.core import OWN_DIM, OWN_P, OWN_PE, SLOT_DIM, FMAState, Tables, off_diagonal
 from iamappo.hierarchy import comm
 
 if TYPE_CHECKING:
@@ -231,11 +231,11 @@ def local_beta(env: FMAEnv) -> torch.Tensor:
     rows = torch.arange(n, device=obs.local.device)
     member = tables.team_weights[tables.pattern_index(env.state.pattern), rows] > 0  # [B, N, N]
     heard = off_diagonal(member) & obs.local_mask  # [B, N, N-1]
-    slots = obs.local[..., 6:].unflatten(-1, (n - 1, 4))[..., :2]  # neighbours' positions
+    slots = obs.local[..., OWN_DIM:].unflatten(-1, (n - 1, SLOT_DIM))[..., OWN_P]  # p_j
     dtype = obs.local.dtype
     count = 1 + heard.sum(-1, keepdim=True).to(dtype)
-    centre = (obs.local[..., :2] + (slots * heard.unsqueeze(-1).to(dtype)).sum(-2)) / count
-    beta = torch.linalg.vector_norm(centre - obs.local[..., 4:6], dim=-1, keepdim=True)
+    centre = (obs.local[..., OWN_P] + (slots * heard.unsqueeze(-1).to(dtype)).sum(-2)) / count
+    beta = torch.linalg.vector_norm(centre - obs.local[..., OWN_PE], dim=-1, keepdim=True)
     return torch.cat([beta, count / member.sum(-1, keepdim=True).to(dtype)], dim=-1)
 
 
@@ -263,10 +263,13 @@ def division_features(env: FMAEnv, features: str = "o+rule") -> torch.Tensor:
 
 
 def division_feature_dim(num_agents: int, num_formations: int, features: str = "o+rule") -> int:
-    """Width of :func:`division_features` for N agents, K formations and a feature set."""
+    """Width of :func:`division_features` for N agents, K formations and a feature set: o_i,
+    one mask entry per other agent, the pattern's one-hot, and for ``"o+rule"`` the estimate
+    (beta_i, share heard) and its one-hot instruction."""
     _check_features(features)
     extra = num_formations + 2 if features == "o+rule" else 0
-    return 6 + 5 * (num_agents - 1) + num_formations + extra
+    o_i = OWN_DIM + SLOT_DIM * (num_agents - 1)
+    return o_i + (num_agents - 1) + num_formations + extra
 
 
 def aggregate_confidence(z: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
@@ -307,6 +310,36 @@ class DivisionPolicy(nn.Module):
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         return self.net(self.obs_norm.normalize(h))
+
+    def spec(self) -> dict[str, Any]:
+        """What rebuilds the network (JSON-able): ``{"in_dim", "num_formations",
+        "hidden_sizes", "features"}``."""
+        return {
+            "in_dim": self.in_dim,
+            "num_formations": self.num_formations,
+            "hidden_sizes": list(self.hidden),
+            "features": self.features,
+        }
+
+    @classmethod
+    def from_spec(
+        cls, spec: Mapping[str, Any], state: Mapping[str, torch.Tensor] | None = None
+    ) -> DivisionPolicy:
+        """The pi_f :meth:`spec` describes, with ``state`` (a state dict) loaded if given.
+
+        Raises ValueError if ``spec`` is malformed, names no feature set of
+        :data:`FEATURE_SETS`, or ``state`` does not fit the network.
+        """
+        if spec.get("features") not in FEATURE_SETS:
+            raise ValueError(
+                f"network {dict(spec)} records no input feature set of {FEATURE_SETS} "
+                f"(features={spec.get('features')!r})"
+            )
+        check_spec(spec, ints=("in_dim", "num_formations"), lists=("hidden_sizes",))
+        pi_f = cls(spec["in_dim"], spec["num_formations"], spec["hidden_sizes"], spec["features"])
+        if state is not None:
+            load_state(pi_f, state, spec)
+        return pi_f
 
 
 class LearnedRule(DivisionRule):

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+import typing
 
 from iamappo.common.config import ConfigBase
+
+MAX_LOG_STD = 20.0
+"""Largest ``|init_log_std|``. The policy's log-density divides by std^2 = exp(2 log std),
+which float32 holds only for |log std| < 44 (beyond, std^2 is 0 or inf and the losses NaN);
+20 (std from 2e-9 to 5e8) leaves room for learning to move it and refuses no sane value."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,10 +72,10 @@ class MAPPOConfig(ConfigBase):
     keep_checkpoints: int = 3
     """Checkpoints kept on disk."""
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
-
+    def validate(self) -> None:
+        """Value checks; the types are checked by ConfigBase."""
         need = self.need
+        self.need_finite(*_float_fields())
         for name in ("num_envs", "rollout_steps", "update_epochs", "num_minibatches"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
         for name in ("checkpoint_every", "keep_checkpoints", "total_env_steps"):
@@ -78,6 +85,11 @@ class MAPPOConfig(ConfigBase):
         for name in ("clip_coef", "value_clip", "actor_lr", "critic_lr", "max_grad_norm"):
             need(getattr(self, name) > 0, name, "must be > 0")
         need(self.ent_coef >= 0, "ent_coef", "must be >= 0")
+        need(
+            abs(self.init_log_std) <= MAX_LOG_STD,
+            "init_log_std",
+            f"must be in [-{MAX_LOG_STD:g}, {MAX_LOG_STD:g}] (see mappo.config.MAX_LOG_STD)",
+        )
         need(self.credit in ("agent", "team"), "credit", "'agent' or 'team'")
         need(self.lr_schedule in ("linear", "constant"), "lr_schedule", "'linear' or 'constant'")
         need(
@@ -93,9 +105,16 @@ class MAPPOConfig(ConfigBase):
 
     @property
     def steps_per_iteration(self) -> int:
+        """Env-steps per iteration, B x rollout_steps."""
         return self.num_envs * self.rollout_steps
 
     @property
     def num_iterations(self) -> int:
         """Iterations needed to spend ``total_env_steps`` (rounded up)."""
         return -(-self.total_env_steps // self.steps_per_iteration)
+
+
+@functools.cache
+def _float_fields() -> tuple[str, ...]:
+    """Fields of :class:`MAPPOConfig` that hold a float: every one must be finite."""
+    return tuple(n for n, hint in typing.get_type_hints(MAPPOConfig).items() if hint is float)
