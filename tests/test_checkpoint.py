@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from safetensors.torch import load_file, save_file
 
+from iamappo.common.artifact import RECORD
 from iamappo.common.checkpoint import (
-    CheckpointError,
     check_compatible,
     flatten_state,
     latest_checkpoint,
@@ -22,6 +22,9 @@ from iamappo.common.checkpoint import (
     save_checkpoint,
     unflatten_state,
 )
+from iamappo.common.errors import CheckpointError, ConfigMismatchError, TrainingError
+from iamappo.common.run import Run
+from iamappo.common.runlog import read_csv
 
 
 def assert_same(a: Any, b: Any, where: str = "tree") -> None:
@@ -388,3 +391,58 @@ def test_check_compatible_names_each_difference() -> None:
     ):
         assert line in message
     assert "env.n" not in message
+
+
+# ---- the resumable run ----
+def _count(
+    out: Path, total: int = 5, resume: bool = False, meta: Any = None, fail_at: int = 0
+) -> tuple[Run, torch.Tensor]:
+    """A toy stage on :class:`Run`: sums the step numbers, checkpointing every 2 steps."""
+    run = Run(
+        out, meta or {"lr": 1.0}, ["x"], total, resume=resume, progress=False, checkpoint_every=2
+    )
+    value = torch.zeros(()) if run.restored is None else run.restored["value"]
+    with run:
+        while not run.finished:
+            if run.step + 1 == fail_at:
+                raise TrainingError("non-finite toy loss")
+            value = value + run.step
+            run.advance({"x": float(value)}, state=lambda v=value: {"value": v})
+    return run, value
+
+
+def test_a_run_saves_every_k_steps_and_at_the_end(tmp_path: Path) -> None:
+    run, value = _count(tmp_path)
+    assert run.step == 5 and float(value) == 0 + 1 + 2 + 3 + 4
+    steps = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+    assert steps == ["step_000000000002", "step_000000000004", "step_000000000005"]
+    tree, meta, step = load_checkpoint(latest_checkpoint(tmp_path))
+    assert step == 5 and float(tree["value"]) == 10.0
+    assert meta == {"run": {"lr": 1.0}, "metrics": {"x": 10.0}}
+    assert read_csv(tmp_path / "metrics.csv")["x"] == [0.0, 1.0, 3.0, 6.0, 10.0]
+    assert (tmp_path / "tensorboard").is_dir()
+
+
+def test_a_run_or_an_artifact_is_not_overwritten_without_resume(tmp_path: Path) -> None:
+    _count(tmp_path / "run")
+    with pytest.raises(TrainingError, match="already holds a run"):
+        _count(tmp_path / "run")
+    run, value = _count(tmp_path / "run", resume=True)  # nothing left to do
+    assert run.step == 5 and float(value) == 10.0
+    (tmp_path / "done").mkdir()
+    (tmp_path / "done" / RECORD).write_text("{}")  # a finished stage without checkpoints
+    with pytest.raises(TrainingError, match="already holds a run"):
+        _count(tmp_path / "done")
+
+
+def test_an_interrupted_run_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
+    _, whole = _count(tmp_path / "whole")
+    with pytest.raises(TrainingError, match=r"toy loss; last good checkpoint: .*step_0+2$"):
+        _count(tmp_path / "cut", fail_at=4)
+    with pytest.raises(ConfigMismatchError, match=r"lr: saved 1\.0, current 2\.0"):
+        _count(tmp_path / "cut", resume=True, meta={"lr": 2.0})
+    run, resumed = _count(tmp_path / "cut", resume=True)
+    assert run.step == 5 and torch.equal(resumed, whole)
+    assert read_csv(tmp_path / "cut" / "metrics.csv") == read_csv(
+        tmp_path / "whole" / "metrics.csv"
+    )

@@ -9,25 +9,22 @@ import pytest
 import torch
 
 import iamappo.stages.distill as distill
-from iamappo.common.artifact import POLICY_FILE, POLICY_META, artifact_id, save_actor
-from iamappo.common.checkpoint import CheckpointError, latest_checkpoint
-from iamappo.common.config import ConfigError
+from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact, state_bytes, write_artifact
+from iamappo.common.checkpoint import latest_checkpoint
+from iamappo.common.errors import CheckpointError, ConfigError, ConfigMismatchError, TrainingError
 from iamappo.common.networks import GaussianActor
 from iamappo.common.runlog import read_csv
 from iamappo.env import FMAConfig, FMAEnv
+from iamappo.hierarchy.rollout import actor_policy
 from iamappo.mappo import MAPPOConfig
-from iamappo.mappo.trainer import TrainingError
 from iamappo.stages.distill import (
     DistillConfig,
     ReplayMemory,
-    collect,
     distillation_loss,
-    evaluate_student,
-    load_student,
+    fill_replay,
     load_teachers,
-    train_student,
 )
-from iamappo.stages.teacher import TeacherConfig, actor_policy, save_policy
+from iamappo.stages.teacher import TeacherConfig
 
 # short episodes, many of them (what the student generalises from is the variety of initial
 # states), and a pursuer that starts close, so that R < 0 within the episode
@@ -62,7 +59,16 @@ def make_teacher(out: Path, formation: int, env: FMAConfig = ENV, seed: int = 0)
         actor.mean.net[-1].weight.mul_(40)
     config = TeacherConfig(formation=formation, env=env, mappo=MAPPOConfig(hidden_sizes=(16,)))
     out.mkdir(parents=True)
-    save_policy(out, actor, {"stage": "teacher", **config.to_dict()})
+    write_artifact(
+        out,
+        stage="teacher",
+        kind="actor",
+        files={WEIGHTS: state_bytes(actor)},
+        config=config.to_dict(),
+        upstream={},
+        env=env.to_dict(),
+        network=actor.spec(),
+    )
     return out
 
 
@@ -102,12 +108,12 @@ def test_replay_memory_keeps_exactly_the_last_lambda_pairs() -> None:
     assert memory.obs.shape[0] == 37  # never more storage than Lambda
 
 
-def test_collect_stores_each_teachers_mean_action_on_its_own_observations(
+def test_fill_replay_stores_each_teachers_mean_action_on_its_own_observations(
     teachers: dict[int, Path],
 ) -> None:
     loaded = load_teachers(list(teachers.values()))
     assert list(loaded.actors) == [8, 4]  # env.formations order, whatever order given
-    memories = collect(loaded, episodes=6, capacity=10_000, num_envs=4, seed=3)
+    memories = fill_replay(loaded, episodes=6, capacity=10_000, num_envs=4, seed=3)
     for c, memory in memories.items():
         assert len(memory) == 6 * ENV.episode_length * ENV.num_agents  # 2 batches, last cut to 2
         obs, action = memory.contents()
@@ -126,9 +132,9 @@ def test_noisy_collection_visits_other_states_and_still_labels_with_the_mean(
     teachers: dict[int, Path],
 ) -> None:
     loaded = load_teachers(list(teachers.values()))
-    plain = collect(loaded, episodes=2, capacity=10_000, num_envs=2, seed=3, noise=0.0)
-    noisy = collect(loaded, episodes=2, capacity=10_000, num_envs=2, seed=3, noise=1.0)
-    again = collect(loaded, episodes=2, capacity=10_000, num_envs=2, seed=3, noise=1.0)
+    plain = fill_replay(loaded, episodes=2, capacity=10_000, num_envs=2, seed=3, noise=0.0)
+    noisy = fill_replay(loaded, episodes=2, capacity=10_000, num_envs=2, seed=3, noise=1.0)
+    again = fill_replay(loaded, episodes=2, capacity=10_000, num_envs=2, seed=3, noise=1.0)
     for c, memory in noisy.items():
         obs, action = memory.contents()
         with torch.no_grad():
@@ -141,8 +147,8 @@ def test_noisy_collection_visits_other_states_and_still_labels_with_the_mean(
 
 
 def capped_is_newest(loaded: distill.Teachers) -> bool:
-    full = collect(loaded, episodes=3, capacity=10_000, num_envs=4, seed=1)[8].contents()[0]
-    capped = collect(loaded, episodes=3, capacity=100, num_envs=4, seed=1)[8].contents()[0]
+    full = fill_replay(loaded, episodes=3, capacity=10_000, num_envs=4, seed=1)[8].contents()[0]
+    capped = fill_replay(loaded, episodes=3, capacity=100, num_envs=4, seed=1)[8].contents()[0]
     return torch.equal(capped, full[-100:])
 
 
@@ -152,18 +158,18 @@ def test_the_student_reproduces_a_teacher_it_can_represent(tmp_path: Path) -> No
     config = TINY.replace(
         episodes_per_teacher=128, num_envs=128, epochs=30, batch_size=256, hidden_sizes=[64]
     )
-    out = train_student(config, {8: teacher_dir}, tmp_path / "student", progress=False)
+    out = distill.train(config, {8: teacher_dir}, tmp_path / "student", progress=False)
     rows = read_csv(out / "metrics.csv")
     assert rows["step"] == [float(i) for i in range(1, 31)]
     assert rows["loss/distill"][-1] < 0.05 * rows["loss/distill"][0]  # the loss decreases
-    student, meta = load_student(out, {8: teacher_dir})
+    student, record = distill.load(out, {8: teacher_dir})
     teacher = load_teachers({8: teacher_dir}).actors[8]
     # held-out states: teacher play from another seed than the training episodes
-    obs, action = collect(load_teachers([teacher_dir]), 64, 10_000, 64, seed=99)[8].contents()
+    obs, action = fill_replay(load_teachers([teacher_dir]), 64, 10_000, 64, seed=99)[8].contents()
     with torch.no_grad():
         mse = float(distillation_loss(student(obs), action))
         assert mse < 0.03 * float(action.var())  # 97 % of the teacher's variation explained
-        assert meta["holdout_mse"]["holdout/mse"] < 0.03 * float(action.var())
+        assert record.info["holdout/mse"] < 0.03 * float(action.var())
         # it plugs into the policy interface as the teachers do
         env = FMAEnv(F8_ONLY, num_envs=2, seed=5)
         pattern = torch.full_like(env.state.pattern, 8)
@@ -172,13 +178,17 @@ def test_the_student_reproduces_a_teacher_it_can_represent(tmp_path: Path) -> No
 
 
 def test_two_teachers_distil_into_one_student(teachers: dict[int, Path], tmp_path: Path) -> None:
-    out = train_student(TINY.replace(epochs=20), teachers, tmp_path / "student", progress=False)
+    out = distill.train(TINY.replace(epochs=20), teachers, tmp_path / "student", progress=False)
     rows = read_csv(out / "metrics.csv")
     assert rows["loss/distill"][-1] < 0.2 * rows["loss/distill"][0]
     for column in ("holdout/mse", "holdout/mse_F8", "holdout/mse_F4"):  # it generalises
         assert rows[column][-1] < 0.75 * rows[column][0], column
-    student, meta = load_student(out, teachers)
-    assert meta["teachers"] == {str(c): artifact_id(d) for c, d in teachers.items()}
+    student, record = distill.load(out, teachers)
+    assert record.stage == "distill" and record.kind == "actor"
+    assert record.upstream == {
+        f"teacher{c}": read_artifact(d).identity() for c, d in teachers.items()
+    }
+    assert record.config == TINY.replace(epochs=20).to_dict()
     assert student.log_std.shape == (2,)
     assert (tmp_path / "student" / "tensorboard").is_dir()
 
@@ -202,41 +212,72 @@ def test_teachers_that_do_not_make_one_set_are_refused(
     other_env = make_teacher(tmp_path / "t4_long", 4, env=ENV.replace(episode_length=20))
     with pytest.raises(CheckpointError, match=r"different env configs.*\['episode_length'\]"):
         load_teachers({8: teachers[8], 4: other_env})
-    student = train_student(TINY.replace(epochs=1), teachers, tmp_path / "s", progress=False)
-    with pytest.raises(CheckpointError, match="holds a 'student' artifact, not a teacher"):
+    student = distill.train(TINY.replace(epochs=1), teachers, tmp_path / "s", progress=False)
+    with pytest.raises(
+        CheckpointError, match="holds a 'distill' artifact, not one of stage teacher"
+    ):
         load_teachers({8: teachers[8], 4: student})
 
 
 def test_a_student_refuses_teachers_it_was_not_distilled_from(
     teachers: dict[int, Path], tmp_path: Path
 ) -> None:
-    out = train_student(TINY.replace(epochs=1), teachers, tmp_path / "student", progress=False)
-    load_student(out)  # without teachers: nothing to compare
+    out = distill.train(TINY.replace(epochs=1), teachers, tmp_path / "student", progress=False)
+    distill.load(out)  # without teachers: nothing to compare
     impostor = make_teacher(tmp_path / "impostor4", 4, seed=123)
-    with pytest.raises(CheckpointError, match=r"teacher F4 given .* is not the one recorded"):
-        load_student(out, {8: teachers[8], 4: impostor})
-    with pytest.raises(CheckpointError, match="not a student"):
-        load_student(teachers[8])
+    with pytest.raises(CheckpointError, match=r"teacher F4 given is not the one recorded"):
+        distill.load(out, {8: teachers[8], 4: impostor})
+    with pytest.raises(CheckpointError, match="not one of stage distill"):
+        distill.load(teachers[8])
 
 
 def test_an_existing_run_is_not_overwritten_without_resume(
     teachers: dict[int, Path], tmp_path: Path
 ) -> None:
-    out = train_student(TINY.replace(epochs=2), teachers, tmp_path / "student", progress=False)
-    weights = (out / POLICY_FILE).read_bytes()
+    out = distill.train(TINY.replace(epochs=2), teachers, tmp_path / "student", progress=False)
+    weights = (out / WEIGHTS).read_bytes()
     with pytest.raises(TrainingError, match="already holds a run"):
-        train_student(TINY.replace(epochs=2), teachers, out, progress=False)
-    train_student(TINY.replace(epochs=2), teachers, out, resume=True, progress=False)
-    assert (out / POLICY_FILE).read_bytes() == weights  # nothing left to do: the same artifact
+        distill.train(TINY.replace(epochs=2), teachers, out, progress=False)
+    distill.train(TINY.replace(epochs=2), teachers, out, resume=True, progress=False)
+    assert (out / WEIGHTS).read_bytes() == weights  # nothing left to do: the same artifact
     with pytest.raises(CheckpointError, match=r"config\.lr"):
-        train_student(TINY.replace(epochs=2, lr=1e-3), teachers, out, resume=True, progress=False)
+        distill.train(TINY.replace(epochs=2, lr=1e-3), teachers, out, resume=True, progress=False)
+
+
+def test_a_resume_on_other_data_is_refused(
+    teachers: dict[int, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    config = TINY.replace(epochs=2, checkpoint_every=1)
+    out = tmp_path / "student"
+    epoch = distill._epoch
+
+    def die_in_the_second_epoch(*args, **kwargs):
+        if latest_checkpoint(out) is not None:
+            raise KeyboardInterrupt
+        return epoch(*args, **kwargs)
+
+    monkeypatch.setattr(distill, "_epoch", die_in_the_second_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        distill.train(config, teachers, out, progress=False)
+    monkeypatch.setattr(distill, "_epoch", epoch)
+    real_fill = distill.fill_replay
+
+    def other_data(*args, **kwargs):  # the same configuration and teachers, other pairs
+        memories = real_fill(*args, **kwargs)
+        for memory in memories.values():
+            memory.obs += 1e-3
+        return memories
+
+    monkeypatch.setattr(distill, "fill_replay", other_data)
+    with pytest.raises(ConfigMismatchError, match="replay_sha256"):
+        distill.train(config, teachers, out, resume=True, progress=False)
 
 
 def test_resume_after_an_interruption_equals_an_uninterrupted_run(
     teachers: dict[int, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     config = TINY.replace(epochs=7, checkpoint_every=2)
-    whole = train_student(config, teachers, tmp_path / "whole", progress=False)
+    whole = distill.train(config, teachers, tmp_path / "whole", progress=False)
 
     epoch = distill._epoch
     calls = {"n": 0}
@@ -249,15 +290,15 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(
 
     monkeypatch.setattr(distill, "_epoch", die_in_the_sixth_epoch)
     with pytest.raises(KeyboardInterrupt):
-        train_student(config, teachers, tmp_path / "killed", progress=False)
+        distill.train(config, teachers, tmp_path / "killed", progress=False)
     assert latest_checkpoint(tmp_path / "killed").name == "step_000000000004"
     assert read_csv(tmp_path / "killed" / "metrics.csv")["step"] == [1.0, 2.0, 3.0, 4.0, 5.0]
-    assert not (tmp_path / "killed" / POLICY_FILE).exists()
+    assert not (tmp_path / "killed" / WEIGHTS).exists()
     monkeypatch.setattr(distill, "_epoch", epoch)
-    killed = train_student(config, teachers, tmp_path / "killed", resume=True, progress=False)
+    killed = distill.train(config, teachers, tmp_path / "killed", resume=True, progress=False)
 
-    assert (killed / POLICY_FILE).read_bytes() == (whole / POLICY_FILE).read_bytes()
-    assert (killed / POLICY_META).read_text() == (whole / POLICY_META).read_text()
+    assert (killed / WEIGHTS).read_bytes() == (whole / WEIGHTS).read_bytes()
+    assert (killed / RECORD).read_text() == (whole / RECORD).read_text()
     rows_whole, rows_killed = read_csv(whole / "metrics.csv"), read_csv(killed / "metrics.csv")
     assert rows_whole == rows_killed and len(rows_whole["step"]) == config.epochs
 
@@ -266,27 +307,28 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(
 def test_a_student_equal_to_its_teacher_meets_the_bar_exactly(tmp_path: Path) -> None:
     teacher_dir = make_teacher(tmp_path / "teacher8", 8, env=F8_ONLY)
     teacher = load_teachers([teacher_dir])
-    copy = save_actor(
-        tmp_path / "copy",
-        teacher.actors[8],
-        {
-            "stage": "student",
-            "env": F8_ONLY.to_dict(),
-            "config": TINY.to_dict(),
-            "teachers": {"8": artifact_id(teacher_dir)},
-        },
+    copy = tmp_path / "copy"
+    write_artifact(
+        copy,
+        stage="distill",
+        kind="actor",
+        files={WEIGHTS: state_bytes(teacher.actors[8])},
+        config=TINY.to_dict(),
+        upstream=teacher.upstream(),
+        env=F8_ONLY.to_dict(),
+        network=teacher.actors[8].spec(),
     )
-    (result,) = evaluate_student(copy, [teacher_dir], episodes=6, seed=7).values()
+    (result,) = distill.evaluate(copy, [teacher_dir], episodes=6, seed=7).values()
     assert result["action_mse"] == 0.0
     assert result["student"] == result["teacher"]
     assert result["penalty_ratio"] == 1.0 and result["meets_bar"]
     with pytest.raises(ConfigError, match="trained on episodes of seeds 0 and 1"):
-        evaluate_student(copy, [teacher_dir], episodes=6, seed=TINY.seed)
+        distill.evaluate(copy, [teacher_dir], episodes=6, seed=TINY.seed)
 
 
 def test_evaluation_reports_every_formation(teachers: dict[int, Path], tmp_path: Path) -> None:
-    out = train_student(TINY, teachers, tmp_path / "student", progress=False)
-    results = evaluate_student(out, teachers, episodes=4, seed=7)
+    out = distill.train(TINY, teachers, tmp_path / "student", progress=False)
+    results = distill.evaluate(out, teachers, episodes=4, seed=7)
     assert list(results) == [8, 4]
     for result in results.values():
         assert result["student"]["episodes"] == result["teacher"]["episodes"] == 4

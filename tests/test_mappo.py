@@ -13,13 +13,22 @@ from pathlib import Path
 import pytest
 import torch
 
-from iamappo.common.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from iamappo.common.checkpoint import latest_checkpoint, load_checkpoint
+from iamappo.common.errors import CheckpointError, TrainingError
 from iamappo.common.runlog import read_csv
 from iamappo.env import FMAConfig, FMAEnv
-from iamappo.env.core import observe
+from iamappo.env.core import TERMS, observe
 from iamappo.hierarchy.rules import fixed_rule
 from iamappo.mappo import MAPPOConfig
-from iamappo.mappo.trainer import MAPPO, Task, TrainingError, collect, total_reward, train
+from iamappo.mappo.trainer import (
+    EPISODE_COLUMNS,
+    MAPPO,
+    REWARDS,
+    Task,
+    collect_rollout,
+    total_reward,
+    train,
+)
 
 ENV = FMAConfig(episode_length=6)
 TINY = MAPPOConfig(
@@ -50,7 +59,7 @@ def test_truncation_bootstraps_from_the_final_state_not_the_reset_one(credit: st
     env = FMAEnv(ENV, num_envs=8, seed=0)
     env.state.t = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
     learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, config)
-    rollout, finished = collect(env, learner, TASK, steps=8)  # env 0 ends after step 6
+    rollout, finished = collect_rollout(env, learner, TASK, steps=8)  # env 0 ends after step 6
     assert rollout.done[:, 0].tolist() == [False] * 5 + [True] + [False] * 2
     assert rollout.done[5].tolist() == [True, True] + [False] * 6
     assert rollout.value.shape == ((8, 8, 8) if credit == "agent" else (8, 8))
@@ -70,13 +79,34 @@ def test_ratio_is_one_on_the_first_minibatch_of_the_first_epoch() -> None:
     config = dataclasses.replace(TINY, update_epochs=1, num_minibatches=1)
     env = FMAEnv(ENV, num_envs=4, seed=0)
     learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, config)
-    rollout, _ = collect(env, learner, TASK, steps=5)
+    rollout, _ = collect_rollout(env, learner, TASK, steps=5)
     with torch.no_grad():
         logp = learner.actor.log_prob(learner.actor(rollout.obs), rollout.action)
     torch.testing.assert_close(logp, rollout.logp, atol=1e-6, rtol=0)
     stats = learner.update(rollout)
     assert stats["policy/approx_kl"] == pytest.approx(0.0, abs=1e-7)
     assert stats["policy/clip_fraction"] == 0.0
+
+
+def test_rewards_are_named_shares_of_the_terms() -> None:
+    env = FMAEnv(ENV, num_envs=3, seed=1)
+    terms = env.step(torch.rand(3, 8, 2) * 2 - 1, env.state.pattern).reward
+    torch.testing.assert_close(total_reward(terms).sum(-1), terms.total)
+    assert torch.equal(REWARDS["R"](terms), terms.agent[..., :3].sum(-1))
+    for k, name in enumerate(TERMS[:3]):
+        assert torch.equal(REWARDS[name](terms), terms.agent[..., k]), name
+    assert EPISODE_COLUMNS[1:5] == tuple(f"episode/{name}" for name in TERMS)
+
+
+def test_any_callable_can_pick_the_patterns(tmp_path: Path) -> None:
+    # the trainer knows no division rule: a plain function of the env gives the same run
+    def all_in_f8(env: FMAEnv) -> torch.Tensor:
+        return torch.full_like(env.state.pattern, 8)
+
+    a = run(tmp_path / "rule")
+    b = train(ENV, TINY, Task(all_in_f8), tmp_path / "fn", meta(TINY), progress=False)
+    for key, value in a.actor.state_dict().items():
+        assert torch.equal(value, b.actor.state_dict()[key]), key
 
 
 def test_two_seeded_runs_are_bit_identical(tmp_path: Path) -> None:
@@ -97,7 +127,8 @@ def test_two_seeded_runs_are_bit_identical(tmp_path: Path) -> None:
 def test_checkpoint_round_trip_holds_every_learning_tensor(tmp_path: Path) -> None:
     learner = run(tmp_path)
     tree, saved, step = load_checkpoint(latest_checkpoint(tmp_path))
-    assert step == TINY.num_iterations and saved["env_steps"] == 80
+    assert step == TINY.num_iterations and saved["metrics"]["env_steps"] == 80
+    assert saved["run"] == meta(TINY)  # what a resume is compared with
     fresh = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY)
     fresh.load_tree(tree["learner"])
     for name in ("actor", "critic", "value_norm"):
@@ -197,6 +228,12 @@ def test_a_run_directory_is_not_overwritten_without_resume(tmp_path: Path) -> No
     run(tmp_path)
     with pytest.raises(TrainingError, match="already holds a run"):
         run(tmp_path)
+    # the trainer writes checkpoints and logs only: the stage that called it writes the artifact
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "checkpoints",
+        "metrics.csv",
+        "tensorboard",
+    ]
 
 
 def test_a_tiny_run_on_an_easy_task_improves_the_return(tmp_path: Path) -> None:

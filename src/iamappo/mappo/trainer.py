@@ -4,13 +4,15 @@ One actor is shared by the homogeneous agents and sees h'_i (the teammate layout
 one centralised critic sees the global state s (CTDE). With ``credit="agent"`` (default) each
 agent learns from its own share of R(t) and the critic gives one value per agent; with
 ``credit="team"`` all agents learn from the shared R(t), one value per env.
+
+The trainer knows no division rule and no stage: a :class:`Task` brings the rule (any callable
+``env -> pattern [B, N]``) and the reward; :func:`train` returns the learner, and the stage that
+called it writes the artifact.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -18,38 +20,27 @@ from typing import Any
 
 import torch
 from torch import nn
-from tqdm import tqdm
 
-from iamappo.common.checkpoint import (
-    check_compatible,
-    latest_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-)
+from iamappo.common.errors import TrainingError
 from iamappo.common.networks import Critic, GaussianActor, RunningMeanStd
-from iamappo.common.runlog import RunLog
+from iamappo.common.run import Run
 from iamappo.env.config import FMAConfig
-from iamappo.env.core import FMAState, RewardTerms, observe
+from iamappo.env.core import EVENTS, TERMS, FMAState, RewardTerms, observe
 from iamappo.env.fma import FMAEnv
-from iamappo.hierarchy.rules import DivisionRule
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.gae import compute_gae
-
-log = logging.getLogger(__name__)
 
 RewardFn = Callable[[RewardTerms], torch.Tensor]
 """``reward(terms) -> [B, N]``: each agent's share of the reward a run optimises."""
 
+DivisionFn = Callable[[FMAEnv], torch.Tensor]
+"""``division(env) -> pattern [B, N]`` (long, formation sizes): who holds which pattern this
+step, e.g. a :class:`~iamappo.hierarchy.rules.DivisionRule`."""
+
 EPISODE_COLUMNS = (
     "episode/R",
-    "episode/R_f",
-    "episode/R_a",
-    "episode/R_e",
-    "episode/R_at",
-    "episode/collisions",
-    "episode/disconnections",
-    "episode/out_of_area",
-    "episode/switches",
+    *(f"episode/{name}" for name in TERMS),
+    *(f"episode/{name}" for name in EVENTS),
 )
 UPDATE_COLUMNS = (
     "loss/policy",
@@ -66,20 +57,23 @@ UPDATE_COLUMNS = (
 )
 
 
-class TrainingError(RuntimeError):
-    """Training cannot go on (e.g. a non-finite loss); the last good checkpoint is kept."""
-
-
 def total_reward(terms: RewardTerms) -> torch.Tensor:
-    """Each agent's share of R(t), the paper's reward."""
-    return terms.agent[..., :3].sum(-1)
+    """Each agent's share ``[B, N]`` of R(t), the paper's reward."""
+    return terms.paper_share()
+
+
+def term_reward(name: str) -> RewardFn:
+    """Each agent's share ``[B, N]`` of the reward term ``name`` alone (one of ``TERMS``)."""
+
+    def reward(terms: RewardTerms) -> torch.Tensor:
+        return terms.share(name)
+
+    return reward
 
 
 REWARDS: dict[str, RewardFn] = {
     "R": total_reward,
-    "R_f": lambda terms: terms.agent[..., 0],
-    "R_a": lambda terms: terms.agent[..., 1],
-    "R_e": lambda terms: terms.agent[..., 2],
+    **{name: term_reward(name) for name in ("R_f", "R_a", "R_e")},
 }
 """Rewards a run can optimise by name: the paper's R, or one of its terms alone (ablations)."""
 
@@ -88,7 +82,7 @@ REWARDS: dict[str, RewardFn] = {
 class Task:
     """What a MAPPO run optimises: who picks the pattern each step, and which reward."""
 
-    division: DivisionRule
+    division: DivisionFn
     reward: RewardFn = total_reward
 
 
@@ -278,7 +272,7 @@ def per_env(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return mask.view(*mask.shape, *([1] * (like.dim() - mask.dim())))
 
 
-def collect(
+def collect_rollout(
     env: FMAEnv,
     learner: MAPPO,
     task: Task,
@@ -363,14 +357,19 @@ def train(
     progress: bool = True,
     init_actor: dict[str, torch.Tensor] | None = None,
 ) -> MAPPO:
-    """Train to ``config.total_env_steps``, checkpointing into ``run_dir``.
+    """Train to ``config.total_env_steps``; return the learner (the caller saves the actor).
+
+    ``run_dir`` receives ``checkpoints/`` (every ``config.checkpoint_every`` iterations and the
+    last), ``metrics.csv`` and ``tensorboard/`` (one row per iteration, :data:`EPISODE_COLUMNS`
+    and :data:`UPDATE_COLUMNS`), through :class:`~iamappo.common.run.Run`.
 
     Args:
-        run_meta: JSON-able description of the run (configs, stage); a resumed run must match it.
-        resume: continue from the newest checkpoint in ``run_dir`` (bit-identical on CPU).
+        run_meta: JSON-able description of the run (configs, stage, upstream identities); a
+            resumed run must match it.
+        resume: continue from the newest checkpoint in ``run_dir`` (bit-identical on CPU);
+            without it a directory that holds a run is refused (TrainingError).
         init_actor: actor weights to start from (fine-tuning); ignored when resuming.
     """
-    run_dir = Path(run_dir)
     env = FMAEnv(env_config, num_envs=config.num_envs, device=config.device, seed=config.seed)
     # stagger the episodes: with all envs in one phase, each iteration sees one slice of the
     # episode and the value targets swing from iteration to iteration
@@ -379,15 +378,21 @@ def train(
     )
     partial = env.state.t > 0
     learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, env_config.num_agents, config)
-    iteration = 0
-    checkpoint = latest_checkpoint(run_dir)
-    if checkpoint is not None and not resume:
-        raise TrainingError(f"{run_dir} already holds a run: pass resume=True or use a new dir")
-    if resume and checkpoint is None:
-        log.info("no checkpoint in %s: starting from scratch", run_dir)
-    if checkpoint is not None:
-        tree, meta, iteration = load_checkpoint(checkpoint)
-        check_compatible(meta["run"], run_meta, what="run configuration")
+    total = config.num_iterations
+    run = Run(
+        run_dir,
+        run_meta,
+        EPISODE_COLUMNS + UPDATE_COLUMNS,
+        total,
+        resume=resume,
+        progress=progress,
+        desc="MAPPO",
+        unit="it",
+        checkpoint_every=config.checkpoint_every,
+        keep_checkpoints=config.keep_checkpoints,
+    )
+    if run.restored is not None:
+        tree = run.restored
         learner.load_tree(tree["learner"])
         env.state = FMAState(**{k: v.to(env.device) for k, v in tree["env_state"].items()})
         env.obs = observe(env.config, env.tables, env.state)
@@ -398,48 +403,29 @@ def train(
         if not config.learn_std:
             with torch.no_grad():
                 learner.actor.log_std.fill_(config.init_log_std)
-    runlog = RunLog(run_dir, EPISODE_COLUMNS + UPDATE_COLUMNS, resume_step=iteration or None)
-    total = config.num_iterations
-    bar = tqdm(total=total, initial=iteration, disable=not progress, desc="MAPPO", unit="it")
-    last_saved = checkpoint
-    try:
-        while iteration < total:
-            learner.set_progress(iteration / total)
+
+    def state() -> dict[str, Any]:
+        return {
+            "learner": learner.state_tree(),
+            "env_state": dataclasses.asdict(env.state),
+            "env_rng": env.generator.get_state(),
+            "partial": partial.clone(),
+        }
+
+    with run:
+        while not run.finished:
+            learner.set_progress(run.step / total)
             start = time.perf_counter()
-            rollout, finished = collect(env, learner, task, config.rollout_steps, partial)
+            rollout, finished = collect_rollout(env, learner, task, config.rollout_steps, partial)
             collected = time.perf_counter()
             metrics = learner.update(rollout)
             elapsed = time.perf_counter() - start
-            iteration += 1
             metrics |= episode_metrics(finished)
             metrics |= {
                 "time/env_steps_per_s": config.steps_per_iteration / elapsed,
                 "time/rollout_share": (collected - start) / elapsed,
-                "env_steps": iteration * config.steps_per_iteration,
+                "env_steps": (run.step + 1) * config.steps_per_iteration,
             }
-            runlog.log(iteration, metrics)
-            bar.update(1)
-            if "episode/R" in metrics:
-                bar.set_postfix(R=f"{metrics['episode/R']:.1f}")
-            if iteration % config.checkpoint_every == 0 or iteration == total:
-                tree = {
-                    "learner": learner.state_tree(),
-                    "env_state": dataclasses.asdict(env.state),
-                    "env_rng": env.generator.get_state(),
-                    "partial": partial.clone(),
-                }
-                meta = {"run": run_meta, "env_steps": iteration * config.steps_per_iteration}
-                last_saved = save_checkpoint(
-                    run_dir,
-                    iteration,
-                    tree,
-                    meta | {"metrics": metrics},
-                    keep=config.keep_checkpoints,
-                )
-    except TrainingError as err:
-        raise TrainingError(f"{err}; last good checkpoint: {last_saved or 'none'}") from err
-    finally:
-        bar.close()
-        runlog.close()
-    (run_dir / "run.json").write_text(json.dumps(run_meta, indent=2))
+            postfix = {"R": f"{metrics['episode/R']:.1f}"} if "episode/R" in metrics else None
+            run.advance(metrics, state=state, postfix=postfix)
     return learner

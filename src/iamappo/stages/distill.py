@@ -1,54 +1,53 @@
-"""Stage 2: policy distillation of the teachers into one mixed-formation student (paper III-B).
+"""Stage ``distill``: the teachers distilled into one mixed-formation student pi_s (paper III-B).
 
 Every teacher pi^c plays its own formation F_c with its mean action; each agent-step's pair
 (h'_i, a_c) goes into the replay memory B, which keeps the newest Lambda pairs of each formation
 (B = <(o_1, a_1), ..., (o_C, a_C)>_{x Lambda}). h'_i is already zero-padded to max(C) - 1 teammate
 slots for every formation, so one student pi_s takes them all. pi_s (a GaussianActor with the
-teachers' input layout, so it plugs into ``teachers.actor_policy`` and into MAPPO fine-tuning)
-is fitted by the MSE of eq. (distillation update) between its mean and the teacher's action.
-See docs/distillation.md.
+teachers' input layout, so it plugs into ``hierarchy.rollout.actor_policy`` and into MAPPO
+fine-tuning) is fitted by the MSE of eq. (distillation update) between its mean and the
+teacher's action. See docs/distillation.md.
+
+``train`` writes, into its directory (``distill`` in a reproduce run)::
+
+    artifact.json         the record (stage "distill", kind "actor"; config = DistillConfig,
+                          upstream = the teachers "teacher8", "teacher4", info = held-out MSE)
+    weights.safetensors   pi_s's state dict
+    checkpoints/          the resumable run's checkpoints (per ``checkpoint_every`` epochs)
+    metrics.csv           train and held-out loss per formation, one row per epoch
+    tensorboard/          the same
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
-from tqdm import tqdm
 
 from iamappo.common.artifact import (
-    POLICY_META,
-    actor_spec,
-    artifact_id,
+    WEIGHTS,
+    Artifact,
     check_upstream,
-    load_actor,
-    save_actor,
+    read_artifact,
+    state_bytes,
+    write_artifact,
 )
-from iamappo.common.checkpoint import (
-    CheckpointError,
-    check_compatible,
-    latest_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-)
-from iamappo.common.config import ConfigBase, ConfigError
+from iamappo.common.config import ConfigBase
+from iamappo.common.errors import CheckpointError, ConfigError, TrainingError
+from iamappo.common.files import tensor_digest
 from iamappo.common.networks import GaussianActor
-from iamappo.common.runlog import RunLog
+from iamappo.common.run import Run, restore, snapshot
 from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
-from iamappo.hierarchy.rollout import Policy, rollout
+from iamappo.hierarchy.rollout import Policy, actor_policy, evaluate_policy, rollout, summarise
 from iamappo.hierarchy.rules import fixed_rule
-from iamappo.mappo.trainer import TrainingError
-from iamappo.stages.teacher import TeacherConfig, actor_policy, evaluate, load_policy, summarise
+from iamappo.stages import teacher
+from iamappo.stages.teacher import TeacherConfig
 
-log = logging.getLogger(__name__)
-
-STAGE = "student"
+STAGE = "distill"
 BAR = 0.9
 """The student's mean R must be at least 90 % of its teacher's: R_s >= R_c / BAR (R <= 0)."""
 
@@ -91,9 +90,7 @@ class DistillConfig(ConfigBase):
     keep_checkpoints: int = 3
     """Checkpoints kept on disk."""
 
-    def __post_init__(self) -> None:
-        if self.hidden_sizes is not None:
-            object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+    def validate(self) -> None:
         need = self.need
         for name in ("episodes_per_teacher", "holdout_episodes", "num_envs", "capacity"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
@@ -168,8 +165,12 @@ class Teachers:
 
     env: FMAConfig
     actors: dict[int, GaussianActor]  # by formation size c
-    ids: dict[int, dict[str, Any]]  # artifacts.artifact_id of each
+    ids: dict[int, dict[str, Any]]  # Artifact.identity() of each, by c
     device: str
+
+    def upstream(self) -> dict[str, dict[str, Any]]:
+        """The identities by upstream name, ``{"teacher8": ..., "teacher4": ...}``."""
+        return {f"teacher{c}": identity for c, identity in self.ids.items()}
 
 
 def load_teachers(teacher_dirs: TeacherDirs, device: str = "cpu") -> Teachers:
@@ -186,20 +187,20 @@ def load_teachers(teacher_dirs: TeacherDirs, device: str = "cpu") -> Teachers:
     )
     if not items:
         raise CheckpointError("no teachers given: pass one teacher run directory per formation")
-    loaded: dict[int, tuple[Path, GaussianActor, TeacherConfig]] = {}
+    loaded: dict[int, tuple[Artifact, GaussianActor, TeacherConfig]] = {}
     for key, path in items:
-        actor, meta = load_policy(path, device=device)
-        config = TeacherConfig.from_dict({k: v for k, v in meta.items() if k != "stage"})
+        actor, artifact = teacher.load(path, device=device)
+        config = TeacherConfig.from_dict(artifact.config)
         c = config.formation
         if key is not None and key != c:
             raise CheckpointError(f"{path} is a teacher of F{c}, given as the teacher of F{key}")
         if c in loaded:
             raise CheckpointError(
-                f"two teachers of F{c}: {loaded[c][0]} and {path}; pass one per formation"
+                f"two teachers of F{c}: {loaded[c][0].path} and {path}; pass one per formation"
             )
-        loaded[c] = (path, actor, config)
+        loaded[c] = (artifact, actor, config)
     (first, _, base), *others = loaded.values()
-    for path, _, config in others:
+    for artifact, _, config in others:
         if config.env != base.env:
             fields = [
                 f.name
@@ -207,7 +208,8 @@ def load_teachers(teacher_dirs: TeacherDirs, device: str = "cpu") -> Teachers:
                 if getattr(config.env, f.name) != getattr(base.env, f.name)
             ]
             raise CheckpointError(
-                f"the teachers were trained on different env configs: {first} and {path} "
+                f"the teachers were trained on different env configs: {first.path} and "
+                f"{artifact.path} "
                 f"differ in {fields}; distil teachers of one env"
             )
     missing = [c for c in base.env.formations if c not in loaded]
@@ -220,12 +222,12 @@ def load_teachers(teacher_dirs: TeacherDirs, device: str = "cpu") -> Teachers:
     return Teachers(
         env=base.env,
         actors={c: loaded[c][1] for c in order},
-        ids={c: artifact_id(loaded[c][0]) for c in order},
+        ids={c: loaded[c][0].identity() for c in order},
         device=device,
     )
 
 
-def collect(
+def fill_replay(
     teachers: Teachers,
     episodes: int,
     capacity: int,
@@ -288,33 +290,31 @@ def distillation_loss(student_mean: torch.Tensor, teacher_action: torch.Tensor) 
     return ((student_mean - teacher_action.clamp(-1.0, 1.0)) ** 2).mean()
 
 
-def train_student(
+def train(
     config: DistillConfig,
     teacher_dirs: TeacherDirs,
     out_dir: str | Path,
     resume: bool = False,
     progress: bool = True,
 ) -> Path:
-    """Distil the teachers into pi_s; write ``out_dir/policy.safetensors`` + ``policy.json``.
+    """Distil the teachers into pi_s; write its artifact (``artifact.json`` +
+    ``weights.safetensors``).
 
     ``out_dir`` also holds ``checkpoints/`` (per ``checkpoint_every`` epochs), ``metrics.csv``
     and ``tensorboard/`` (train loss and held-out loss per formation, per epoch). A directory
-    that holds a run is refused unless ``resume``; resuming continues from its newest checkpoint
-    bit-identically on CPU, after collecting the replay memory again from the seeded teachers
-    and checking it equals the recorded one (sha256). Raises CheckpointError for unusable
-    teachers or a resume under another configuration, TrainingError on a non-finite loss.
+    that holds a run is refused unless ``resume`` (TrainingError); resuming continues from its
+    newest checkpoint bit-identically on CPU, after collecting the replay memory again from the
+    seeded teachers: the run meta holds its sha256, so other data is refused like another
+    configuration. Raises CheckpointError for unusable teachers or a resume under another
+    configuration, TrainingError on a non-finite loss. Returns ``out_dir``.
     """
     out = Path(out_dir)
-    checkpoint = latest_checkpoint(out)
-    if not resume and (checkpoint is not None or (out / POLICY_META).exists()):
-        raise TrainingError(f"{out} already holds a run: pass resume=True or use a new dir")
-    if resume and checkpoint is None:
-        log.info("no checkpoint in %s: starting from scratch", out)
+    Run.check_start(out, resume)  # before collecting: a refusal costs nothing
     teachers = load_teachers(teacher_dirs, config.device)
     hidden = _student_hidden(config, teachers)
 
     # collect: the replay memory B, and held-out pairs from other episodes
-    replay = collect(
+    replay = fill_replay(
         teachers,
         config.episodes_per_teacher,
         config.capacity,
@@ -323,64 +323,62 @@ def train_student(
         config.noise,
     )
     holdout_pairs = config.holdout_episodes * teachers.env.episode_length * teachers.env.num_agents
-    holdout = collect(
+    holdout = fill_replay(
         teachers, config.holdout_episodes, holdout_pairs, config.num_envs, config.seed + 1
     )
     obs, target = (torch.cat(x) for x in zip(*(m.contents() for m in replay.values()), strict=True))
     run_meta = {
         "stage": STAGE,
-        "env": teachers.env.to_dict(),
         "config": config.to_dict(),
-        "teachers": {str(c): _identity(i) for c, i in teachers.ids.items()},
-        "replay_sha256": _digest(obs, target),
+        "env": teachers.env.to_dict(),
+        "upstream": teachers.upstream(),
+        "replay_sha256": tensor_digest(obs, target),
     }
 
     student = _new_student(teachers, hidden, obs, config.seed)
     optimizer = torch.optim.Adam(student.mean.parameters(), lr=config.lr)
     order_rng = torch.Generator("cpu").manual_seed(config.seed + 1)
-    epoch = 0
-    if checkpoint is not None:
-        tree, meta, epoch = load_checkpoint(checkpoint)
-        check_compatible(meta["run"], run_meta, what="run configuration")
-        student.load_state_dict(tree["student"])
-        optimizer.load_state_dict(tree["optimizer"])
-        order_rng.set_state(tree["order_rng"])
     columns = ["loss/distill", "holdout/mse", *(f"holdout/mse_F{c}" for c in replay)]
-    runlog = RunLog(out, columns, resume_step=epoch or None)
-    bar = tqdm(total=config.epochs, initial=epoch, disable=not progress, desc="distil", unit="ep")
-    try:
+    run = Run(
+        out,
+        run_meta,
+        columns,
+        config.epochs,
+        resume=resume,
+        progress=progress,
+        desc="distil",
+        unit="ep",
+        checkpoint_every=config.checkpoint_every,
+        keep_checkpoints=config.keep_checkpoints,
+    )
+    parts = {"student": student, "optimizer": optimizer, "order_rng": order_rng}
+    if run.restored is not None:
+        restore(run.restored, parts)
+
+    with run:
         # update: epochs of minibatch steps on the MSE of eq. (distillation update)
-        while epoch < config.epochs:
+        while not run.finished:
             loss = _epoch(student, optimizer, obs, target, config.batch_size, order_rng)
-            epoch += 1
             metrics = {"loss/distill": loss, **_holdout_metrics(student, holdout)}
-            runlog.log(epoch, metrics)
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss:.2e}")
-            if epoch % config.checkpoint_every == 0 or epoch == config.epochs:
-                tree = {
-                    "student": student.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "order_rng": order_rng.get_state(),
-                }
-                meta = {"run": run_meta, "metrics": metrics}
-                save_checkpoint(out, epoch, tree, meta, keep=config.keep_checkpoints)
-    finally:
-        bar.close()
-        runlog.close()
-    artifact = {
-        **run_meta,
-        "teachers": {str(c): i for c, i in teachers.ids.items()},
-        "holdout_mse": _holdout_metrics(student, holdout),
-    }
-    save_actor(out, student, artifact)
+            run.advance(metrics, state=lambda: snapshot(parts), postfix={"loss": f"{loss:.2e}"})
+    write_artifact(
+        out,
+        stage=STAGE,
+        kind="actor",
+        files={WEIGHTS: state_bytes(student)},
+        config=config.to_dict(),
+        upstream=teachers.upstream(),
+        env=teachers.env.to_dict(),
+        network=student.spec(),
+        info=_holdout_metrics(student, holdout),
+    )
     return out
 
 
 def _student_hidden(config: DistillConfig, teachers: Teachers) -> tuple[int, ...]:
     if config.hidden_sizes is not None:
         return config.hidden_sizes
-    sizes = {c: tuple(actor_spec(a)["hidden_sizes"]) for c, a in teachers.actors.items()}
+    sizes = {c: tuple(a.spec()["hidden_sizes"]) for c, a in teachers.actors.items()}
     if len(set(sizes.values())) > 1:
         raise ConfigError(
             f"DistillConfig.hidden_sizes=None: the teachers' hidden sizes differ ({sizes}); "
@@ -442,73 +440,70 @@ def _holdout_metrics(student: GaussianActor, holdout: dict[int, ReplayMemory]) -
     return {"holdout/mse": overall, **{f"holdout/mse_F{c}": v for c, v in losses.items()}}
 
 
-def _identity(artifact: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in artifact.items() if k != "path"}
+def load(
+    run_dir: str | Path, teacher_dirs: TeacherDirs | None = None, device: str = "cpu"
+) -> tuple[GaussianActor, Artifact]:
+    """(pi_s on ``device``, its record) from a distill run directory; never executes code.
 
-
-def _digest(*tensors: torch.Tensor) -> str:
-    digest = hashlib.sha256()
-    for t in tensors:
-        digest.update(t.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
-
-
-def load_student(
-    student_dir: str | Path, teacher_dirs: TeacherDirs | None = None, device: str = "cpu"
-) -> tuple[GaussianActor, dict[str, Any]]:
-    """(pi_s, its description) from a distillation run directory.
-
-    With ``teacher_dirs``, raise CheckpointError unless they are exactly the teachers it was
-    distilled from (same formations, same weights by sha256).
+    ``record.config`` is the DistillConfig dict, ``record.info`` the held-out MSE. With
+    ``teacher_dirs``, raise CheckpointError unless they are exactly the teachers it was
+    distilled from (same formations, same files by sha256).
     """
-    actor, meta = load_actor(student_dir, stage=STAGE, device=device)
-    obs_dim = FMAConfig.from_dict(meta["env"]).team_obs_dim
-    if actor_spec(actor)["obs_dim"] != obs_dim:
+    artifact = read_artifact(run_dir, stage=STAGE, kind="actor")
+    actor = artifact.module(GaussianActor, device)
+    obs_dim = FMAConfig.from_dict(artifact.env or {}).team_obs_dim
+    if actor.spec()["obs_dim"] != obs_dim:
         raise CheckpointError(
-            f"{Path(student_dir) / POLICY_META} contradicts itself: its env gives h'_i "
-            f"{obs_dim} floats, its network takes {actor_spec(actor)['obs_dim']}; distil again"
+            f"{artifact.path} contradicts itself: its env gives h'_i {obs_dim} floats, its "
+            f"network takes {actor.spec()['obs_dim']}; distil again"
         )
     if teacher_dirs is not None:
-        given = load_teachers(teacher_dirs, device).ids
-        recorded = meta["teachers"]
-        if sorted(recorded) != sorted(str(c) for c in given):
+        given = load_teachers(teacher_dirs, device)
+        recorded = artifact.upstream
+        if sorted(recorded) != sorted(given.upstream()):
             raise CheckpointError(
-                f"{student_dir} was distilled from teachers of formations {sorted(recorded)}, "
-                f"given teachers of {sorted(given)}; pass the recorded ones"
+                f"{run_dir} was distilled from teachers {sorted(recorded)}, given teachers "
+                f"{sorted(given.upstream())}; pass the recorded ones"
             )
-        for c, actual in given.items():
-            check_upstream(recorded[str(c)], actual, what=f"teacher F{c}")
-    return actor, meta
+        for c, actual in given.ids.items():
+            check_upstream(recorded[f"teacher{c}"], actual, what=f"teacher F{c}")
+    return actor, artifact
 
 
-def evaluate_student(
-    student_dir: str | Path, teacher_dirs: TeacherDirs, episodes: int = 600, seed: int = 12345
+def evaluate(
+    run_dir: str | Path,
+    teacher_dirs: TeacherDirs,
+    episodes: int = 600,
+    seed: int = 12345,
+    device: str = "cpu",
 ) -> dict[int, dict[str, Any]]:
     """Per formation c: pi_s against teacher c on the same ``episodes`` seeded episodes.
 
     Returns ``{c: {"action_mse", "teacher", "student", "penalty_ratio", "meets_bar"}}``:
     ``action_mse`` is the distillation loss of pi_s on the states teacher c visits while it plays
     (held out: ``seed`` must differ from the training seeds); ``teacher`` and ``student`` are
-    :func:`teachers.summarise` of each playing fixed F_c with its mean action;
+    :func:`~iamappo.hierarchy.rollout.summarise` of each playing fixed F_c with its mean action;
     ``penalty_ratio`` = R_s / R_c (R <= 0, so the student's penalty as a multiple of the
     teacher's; NaN if R_c = 0); ``meets_bar``: R_s >= R_c / 0.9, i.e. the student's penalty is at
     most 1/0.9 of the teacher's ("R_s is >= 90 % of R_c").
     """
-    student, meta = load_student(student_dir, teacher_dirs)
-    config = DistillConfig.from_dict(meta["config"])
+    student, artifact = load(run_dir, teacher_dirs, device)
+    config = DistillConfig.from_dict(artifact.config)
     if seed in (config.seed, config.seed + 1):
         raise ConfigError(
             f"seed={seed}: the student was trained on episodes of seeds {config.seed} and "
             f"{config.seed + 1}; evaluate on another seed"
         )
-    teachers = load_teachers(teacher_dirs)
+    teachers = load_teachers(teacher_dirs, device)
     results: dict[int, dict[str, Any]] = {}
-    for c, teacher in teachers.actors.items():
+    for c, actor in teachers.actors.items():
         rule = fixed_rule(c)
-        policy, losses = _probe(actor_policy(teacher), student)
-        env = FMAEnv(teachers.env, num_envs=episodes, seed=seed)
+        policy, losses = _probe(actor_policy(actor), student)
+        env = FMAEnv(teachers.env, num_envs=episodes, device=device, seed=seed)
         teacher_summary = summarise(rollout(env, policy, rule, seed=seed))
-        student_summary = evaluate(teachers.env, actor_policy(student), rule, episodes, seed)
+        student_summary = evaluate_policy(
+            teachers.env, actor_policy(student), rule, episodes, seed, device
+        )
         r_c, r_s = teacher_summary["R"], student_summary["R"]
         results[c] = {
             "action_mse": float(torch.stack(losses).mean()),

@@ -1,6 +1,6 @@
-"""Stage 3, policy imitation (IL): the decentralised division policy pi_f learns the central rule.
+"""Stage ``imitate``, policy imitation (IL): the decentralised pi_f learns the central rule.
 
-Data: run CE-MAPPO (the central rule pi_f* decides, the low-level policy pi_s acts) and store, for
+Data: run CE-MAPPO (the central rule pi_f* decides, the distilled pi_s acts) and store, for
 every agent-step, h_i (what agent i hears, :func:`~iamappo.hierarchy.rules.division_features`) and
 the central rule's one-hot instruction z_i (eq. (central control)). Training: minimise the MSE
 between pi_f(h_i) and z_i over minibatches (paper: L(theta_f) = sum_t sum_i ||pi_f(h_i) - z_i||,
@@ -8,39 +8,40 @@ named an MSE loss). Reports on held-out CE-MAPPO episodes: how often the pattern
 choose (after confidence communication and aggregation) equals the central rule's, and how often
 a teammate under that pattern is beyond delta_com.
 
-Artifact: ``out_dir/division.safetensors`` (pi_f's weights and input statistics) and
-``division.json`` (configuration, architecture, the upstream student's identity, the report).
+``train`` writes, into its directory (``imitate`` in a reproduce run)::
+
+    artifact.json         the record (stage "imitate", kind "division_policy"; config =
+                          ImitateConfig, upstream = "distill", info = the agreement report)
+    weights.safetensors   pi_f's state dict (weights and input statistics)
+    checkpoints/          the resumable run's checkpoints (per ``checkpoint_every`` epochs)
+    metrics.csv           train and held-out loss, agreement, one row per epoch
+    tensorboard/          the same
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 from pathlib import Path
-from typing import Any
 
 import torch
-from safetensors.torch import load as load_tensors
-from safetensors.torch import save as save_tensors
-from tqdm import tqdm
 
-from iamappo.common.artifact import write_atomic
-from iamappo.common.checkpoint import (
-    CheckpointError,
-    ConfigMismatchError,
-    check_compatible,
-    latest_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
+from iamappo.common.artifact import (
+    WEIGHTS,
+    Artifact,
+    check_upstream,
+    read_artifact,
+    state_bytes,
+    write_artifact,
 )
-from iamappo.common.config import ConfigBase, is_int
-from iamappo.common.runlog import RunLog
+from iamappo.common.config import ConfigBase
+from iamappo.common.errors import TrainingError
+from iamappo.common.files import tensor_digest
+from iamappo.common.run import Run, restore, snapshot
 from iamappo.env.config import FMAConfig
-from iamappo.env.core import Tables, team_slots
+from iamappo.env.core import OWN_PV, SLOT_DIM, Tables, team_slots
 from iamappo.env.fma import FMAEnv
-from iamappo.hierarchy.rollout import Policy
+from iamappo.hierarchy.rollout import Policy, actor_policy
 from iamappo.hierarchy.rules import (
     FEATURE_SETS,
     DivisionPolicy,
@@ -50,15 +51,14 @@ from iamappo.hierarchy.rules import (
     division_features,
     pattern_from_confidence,
 )
-from iamappo.mappo.trainer import TrainingError
+from iamappo.stages import distill
 
-DIVISION_FILE = "division.safetensors"
-DIVISION_META = "division.json"
+STAGE = "imitate"
 COLUMNS = ("loss/train", "loss/heldout", "agreement/heldout", "lost/pi_f")
 
 
 @dataclasses.dataclass(frozen=True)
-class ImitationConfig(ConfigBase):
+class ImitateConfig(ConfigBase):
     """Policy imitation of the central rule (paper section III-C); defaults are what we ship."""
 
     episodes: int = 256
@@ -74,34 +74,29 @@ class ImitationConfig(ConfigBase):
     hidden_sizes: tuple[int, ...] = (64, 64)
     """Hidden widths of pi_f's MLP."""
     features: str = "o+rule"
-    """pi_f's input set (:data:`~iamappo.hierarchy.rules.FEATURE_SETS`): ``"o"`` is o_i with its slot mask
-    and current pattern (closest to the paper's h_i = o_i); ``"o+rule"`` adds the central rule
-    applied to what agent i hears."""
+    """pi_f's input set (:data:`~iamappo.hierarchy.rules.FEATURE_SETS`): ``"o"`` is o_i with its
+    slot mask and current pattern (closest to the paper's h_i = o_i); ``"o+rule"`` adds the
+    central rule applied to what agent i hears."""
     seed: int = 0
     """Seed of the training episodes (held-out: seed + 1), pi_f's init and the minibatch order."""
     device: str = "cpu"
-    """Torch device of the envs and of pi_f (the low-level policy must live there too)."""
+    """Torch device of the envs, of pi_s and of pi_f."""
     checkpoint_every: int = 5
     """Epochs between checkpoints (the last epoch always saves)."""
     keep_checkpoints: int = 3
     """Checkpoints kept on disk."""
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+    def validate(self) -> None:
         need = self.need
         for name in ("episodes", "heldout_episodes", "epochs", "batch_size"):
-            need(is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "an int >= 1")
+            need(getattr(self, name) >= 1, name, "an int >= 1")
         for name in ("checkpoint_every", "keep_checkpoints"):
-            need(is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "an int >= 1")
-        need(is_int(self.seed) and self.seed >= 0, "seed", "an int >= 0")
+            need(getattr(self, name) >= 1, name, "an int >= 1")
+        need(self.seed >= 0, "seed", "an int >= 0")
         need(self.features in FEATURE_SETS, "features", f"one of {FEATURE_SETS}")
+        need(math.isfinite(self.lr) and self.lr > 0, "lr", "a finite number > 0")
         need(
-            isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0,
-            "lr",
-            "a finite number > 0",
-        )
-        need(
-            len(self.hidden_sizes) >= 1 and all(is_int(h) and h >= 1 for h in self.hidden_sizes),
+            len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),
             "hidden_sizes",
             "at least one layer, widths ints >= 1",
         )
@@ -111,16 +106,9 @@ class ImitationConfig(ConfigBase):
 class Demonstrations:
     """Agent-steps of CE-MAPPO episodes; leading axes ``[T, B, N]``."""
 
-    h: torch.Tensor  # [T, B, N, F] pi_f's input h_i (o_i and its slot mask); [..., :4] = (p_i, v_i)
+    h: torch.Tensor  # [T, B, N, F] pi_f's input h_i (o_i, ...); [..., OWN_PV] = (p_i, v_i)
     z: torch.Tensor  # [T, B, N, K] the central rule's one-hot instruction z_i
     neighbours: torch.Tensor  # [T, B, N, N] bool, xi_i at decision time
-
-    def digest(self) -> str:
-        """sha256 of the tensors' bytes (identifies the data a checkpoint was trained on)."""
-        sha = hashlib.sha256()
-        for x in (self.h, self.z, self.neighbours):
-            sha.update(x.detach().cpu().contiguous().numpy().tobytes())
-        return sha.hexdigest()
 
 
 def collect_demonstrations(
@@ -165,7 +153,7 @@ def lost_teammates(
     delta_com (``Observation.team_lost`` of that pattern), from stored h_i and neighbour sets."""
     *lead, n = pattern.shape
     kidx = tables.pattern_index(pattern).reshape(-1, n)
-    pv = h[..., :4].reshape(-1, n, 4)
+    pv = h[..., OWN_PV].reshape(-1, n, SLOT_DIM)
     _, _, lost = team_slots(tables, kidx, pv, neighbours.reshape(-1, n, n))
     return lost.view(*lead, n, -1)
 
@@ -208,53 +196,29 @@ def agreement_report(
     return out
 
 
-def evaluate_division(
-    pi_f: DivisionPolicy,
-    env_config: FMAConfig,
-    policy: Policy,
-    episodes: int,
-    seed: int,
-    device: str = "cpu",
-) -> dict[str, float]:
-    """:func:`agreement_report` on ``episodes`` fresh seeded CE-MAPPO episodes."""
-    demos = collect_demonstrations(env_config, policy, episodes, seed, device, pi_f.features)
-    return agreement_report(pi_f, demos, Tables(env_config, device))
-
-
-def train_imitation(
-    config: ImitationConfig,
-    env_config: FMAConfig,
-    policy: Policy,
+def train(
+    config: ImitateConfig,
+    distill_dir: str | Path,
     out_dir: str | Path,
-    upstream_meta: dict[str, Any],
     resume: bool = False,
     progress: bool = True,
 ) -> Path:
-    """Imitate the central rule; write ``out_dir/division.safetensors`` + ``division.json``.
+    """Imitate the central rule under the distilled pi_s of ``distill_dir``; write pi_f's
+    artifact (``artifact.json`` + ``weights.safetensors``).
 
-    Args:
-        policy: the low-level policy that acts while data is collected (in practice the
-            distilled student pi_s, via ``teachers.actor_policy``); deterministic, so that a
-            resumed run collects the same data.
-        upstream_meta: JSON-able identity of that policy (e.g. ``artifacts.artifact_id`` of the
-            student's directory), recorded in ``division.json`` and checked by
-            :func:`load_division`; a top-level ``path`` entry is informational (a resumed run
-            may find the student moved).
-        resume: continue from the newest checkpoint in ``out_dir``.
-
-    ``out_dir`` also holds ``checkpoints/``, ``metrics.csv`` (one row per epoch) and
-    ``tensorboard/``. Returns ``out_dir``.
+    pi_s acts (its mean action, deterministic, so that a resumed run collects the same data)
+    while the central rule decides, in the env pi_s was distilled in. ``out_dir`` also holds
+    ``checkpoints/``, ``metrics.csv`` (one row per epoch) and ``tensorboard/``. A directory that
+    holds a run is refused unless ``resume`` (TrainingError); resuming continues from the newest
+    checkpoint, and is refused (ConfigMismatchError) under another configuration, another pi_s
+    or if the demonstrations collected now differ (sha256) from those it was trained on.
+    Returns ``out_dir``.
     """
     out = Path(out_dir)
-    run_meta = {
-        "stage": "imitation",
-        "imitation": config.to_dict(),
-        "env": env_config.to_dict(),
-        "upstream": {k: v for k, v in upstream_meta.items() if k != "path"},  # path: for people
-    }
-    checkpoint = latest_checkpoint(out)
-    if checkpoint is not None and not resume:
-        raise TrainingError(f"{out} already holds a run: pass resume=True or use a new dir")
+    Run.check_start(out, resume)  # before collecting: a refusal costs nothing
+    student, student_record = distill.load(distill_dir, device=config.device)
+    env_config = FMAConfig.from_dict(student_record.env or {})
+    policy = actor_policy(student)
     dev = torch.device(config.device)
     tables = Tables(env_config, dev)
 
@@ -265,7 +229,15 @@ def train_imitation(
     heldout = collect_demonstrations(
         env_config, policy, config.heldout_episodes, config.seed + 1, config.device, config.features
     )
-    data_sha = hashlib.sha256((demos.digest() + heldout.digest()).encode()).hexdigest()
+    run_meta = {
+        "stage": STAGE,
+        "config": config.to_dict(),
+        "env": env_config.to_dict(),
+        "upstream": {"distill": student_record.identity()},
+        "data_sha256": tensor_digest(
+            demos.h, demos.z, demos.neighbours, heldout.h, heldout.z, heldout.neighbours
+        ),
+    }
     h, z = demos.h.flatten(0, 2), demos.z.flatten(0, 2)  # [M, F], [M, K]
 
     torch.manual_seed(config.seed)
@@ -278,24 +250,24 @@ def train_imitation(
     pi_f.obs_norm.update(h)
     optim = torch.optim.Adam(pi_f.parameters(), lr=config.lr)
     order = torch.Generator("cpu").manual_seed(config.seed + 2)
-    epoch = 0
-    if checkpoint is not None:
-        tree, meta, epoch = load_checkpoint(checkpoint)
-        check_compatible(meta["run"], run_meta, what="imitation run")
-        if meta.get("data_sha256") != data_sha:
-            raise ConfigMismatchError(
-                f"{checkpoint}: the demonstrations collected now differ from those it was "
-                "trained on (is the low-level policy deterministic? same torch build?): "
-                "start a new run directory"
-            )
-        pi_f.load_state_dict(tree["policy"])
-        optim.load_state_dict(tree["optim"])
-        order.set_state(tree["order_rng"])
+    run = Run(
+        out,
+        run_meta,
+        COLUMNS,
+        config.epochs,
+        resume=resume,
+        progress=progress,
+        desc="IL",
+        unit="epoch",
+        checkpoint_every=config.checkpoint_every,
+        keep_checkpoints=config.keep_checkpoints,
+    )
+    parts = {"policy": pi_f, "optim": optim, "order_rng": order}
+    if run.restored is not None:
+        restore(run.restored, parts)
 
-    runlog = RunLog(out, COLUMNS, resume_step=epoch or None)
-    bar = tqdm(total=config.epochs, initial=epoch, disable=not progress, desc="IL", unit="epoch")
-    try:
-        while epoch < config.epochs:
+    with run:
+        while not run.finished:
             # update: MSE of pi_f(h_i) to z_i over shuffled minibatches
             total = torch.zeros((), device=dev)
             for idx in torch.randperm(h.shape[0], generator=order).split(config.batch_size):
@@ -307,8 +279,7 @@ def train_imitation(
                 total += loss.detach() * idx.numel()
             train_loss = float(total) / h.shape[0]
             if not math.isfinite(train_loss):
-                raise TrainingError(f"epoch {epoch + 1}: the imitation loss is {train_loss}")
-            epoch += 1
+                raise TrainingError(f"epoch {run.step + 1}: the imitation loss is {train_loss}")
             report = agreement_report(pi_f, heldout, tables)
             metrics = {
                 "loss/train": train_loss,
@@ -316,110 +287,57 @@ def train_imitation(
                 "agreement/heldout": report["agreement"],
                 "lost/pi_f": report["lost/pi_f"],
             }
-            runlog.log(epoch, metrics)
-            bar.update(1)
-            bar.set_postfix(loss=f"{train_loss:.4f}", agree=f"{report['agreement']:.3f}")
-            if epoch % config.checkpoint_every == 0 or epoch == config.epochs:
-                tree = {
-                    "policy": pi_f.state_dict(),
-                    "optim": optim.state_dict(),
-                    "order_rng": order.get_state(),
-                }
-                meta = {"run": run_meta, "data_sha256": data_sha, "metrics": metrics}
-                save_checkpoint(out, epoch, tree, meta, keep=config.keep_checkpoints)
-    finally:
-        bar.close()
-        runlog.close()
-    report = agreement_report(pi_f, heldout, tables)
-    save_division(out, pi_f, {**run_meta, "upstream": upstream_meta, "report": report})
+            postfix = {"loss": f"{train_loss:.4f}", "agree": f"{report['agreement']:.3f}"}
+            run.advance(metrics, state=lambda: snapshot(parts), postfix=postfix)
+    write_artifact(
+        out,
+        stage=STAGE,
+        kind="division_policy",
+        files={WEIGHTS: state_bytes(pi_f)},
+        config=config.to_dict(),
+        upstream={"distill": student_record.identity()},
+        env=env_config.to_dict(),
+        network=pi_f.spec(),
+        info=agreement_report(pi_f, heldout, tables),
+    )
     return out
 
 
-def save_division(out_dir: Path, pi_f: DivisionPolicy, meta: dict[str, Any]) -> None:
-    """pi_f's weights (safetensors) and their description (JSON, with the weights' sha256),
-    each written beside its target and renamed into place."""
-    weights = save_tensors({k: v.detach().cpu().contiguous() for k, v in pi_f.state_dict().items()})
-    architecture = {
-        "in_dim": pi_f.in_dim,
-        "num_formations": pi_f.num_formations,
-        "hidden_sizes": list(pi_f.hidden),
-        "features": pi_f.features,
-    }
-    document = {
-        **meta,
-        "architecture": architecture,
-        "weights_sha256": hashlib.sha256(weights).hexdigest(),
-    }
-    text = (
-        json.dumps(document, indent=2) + "\n"
-    )  # TypeError before writing if meta is not JSON-able
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(out_dir / DIVISION_FILE, weights)
-    write_atomic(out_dir / DIVISION_META, text.encode("utf-8"))
+def load(
+    run_dir: str | Path, distill_dir: str | Path | None = None, device: str = "cpu"
+) -> tuple[DivisionPolicy, Artifact]:
+    """(pi_f on ``device``, its record) from an imitate run directory; never executes code.
 
-
-def division_identity(meta: dict[str, Any]) -> dict[str, Any]:
-    """What a downstream stage records of a pi_f artifact: its stage and the sha256 of its
-    weights (``meta`` as :func:`load_division` returns it, which checked that sha256)."""
-    return {"stage": "imitation", "weights_sha256": meta["weights_sha256"]}
-
-
-def load_division(
-    run_dir: str | Path,
-    expected_upstream: dict[str, Any] | None = None,
-    device: str = "cpu",
-) -> tuple[DivisionPolicy, dict[str, Any]]:
-    """(pi_f, its JSON description) from an imitation directory; never executes code.
-
-    With ``expected_upstream`` (the ``upstream_meta`` of the student in use), refuses a pi_f that
-    was imitated under another low-level policy; a top-level ``path`` entry is informational and
-    not compared, so run directories can move. Raises CheckpointError naming the
-    file, the problem and the fix.
+    ``record.config`` is the ImitateConfig dict, ``record.info`` the agreement report. With
+    ``distill_dir``, refuses a pi_f that was imitated under another pi_s than that one (the
+    identity compares files by sha256, not paths, so run directories can move). Raises
+    CheckpointError naming the file, the problem and the fix.
     """
-    run = Path(run_dir)
-    json_path, weights_path = run / DIVISION_META, run / DIVISION_FILE
-    try:
-        meta = json.loads(json_path.read_text())
-        data = weights_path.read_bytes()
-        weights = load_tensors(data)
-    except Exception as err:  # missing files, bad JSON, or a file safetensors refuses
-        raise CheckpointError(
-            f"{run}: no readable {DIVISION_FILE} + {DIVISION_META} ({err}); run the imitation "
-            "stage (train_imitation) first"
-        ) from err
-    digest = hashlib.sha256(data).hexdigest()
-    if meta.get("weights_sha256") != digest:
-        raise CheckpointError(
-            f"{weights_path}: sha256 {digest} is not the {meta.get('weights_sha256')} recorded "
-            f"in {json_path}; the pair was not written together: re-run the imitation stage"
+    artifact = read_artifact(run_dir, stage=STAGE, kind="division_policy")
+    pi_f = artifact.module(DivisionPolicy, device)
+    if distill_dir is not None:
+        actual = read_artifact(distill_dir, stage=distill.STAGE, kind="actor").identity()
+        check_upstream(
+            artifact.upstream.get("distill", {}),
+            actual,
+            what=f"distill run (the low-level policy pi_s {run_dir} was imitated under)",
         )
-    if expected_upstream is not None:
-        recorded = meta.get("upstream")
-        recorded = recorded if isinstance(recorded, dict) else {}
-        expected = json.loads(json.dumps(expected_upstream))
-        keys = sorted(
-            k for k in {*recorded, *expected} if k != "path" and recorded.get(k) != expected.get(k)
-        )
-        if keys:
-            raise CheckpointError(
-                f"{json_path}: pi_f was imitated under another low-level policy (upstream "
-                f"differs in {keys}): re-run train_imitation with the current student, or use "
-                "the student it records"
-            )
-    arch = meta.get("architecture", {})
-    if arch.get("features") not in FEATURE_SETS:
-        raise CheckpointError(
-            f"{json_path}: its architecture records no input feature set of {FEATURE_SETS} "
-            f"(got {arch.get('features')!r}; made by an older iamappo?): re-run the imitation stage"
-        )
-    try:
-        pi_f = DivisionPolicy(
-            arch["in_dim"], arch["num_formations"], arch["hidden_sizes"], arch["features"]
-        )
-        pi_f.load_state_dict(weights)
-    except (KeyError, TypeError, ValueError, RuntimeError) as err:
-        raise CheckpointError(
-            f"{json_path}: its architecture does not match {DIVISION_FILE} ({err}): re-run "
-            "the imitation stage"
-        ) from err
-    return pi_f.to(device), meta
+    return pi_f, artifact
+
+
+def evaluate(
+    run_dir: str | Path,
+    distill_dir: str | Path,
+    episodes: int = 600,
+    seed: int = 12345,
+    device: str = "cpu",
+) -> dict[str, float]:
+    """:func:`agreement_report` of pi_f on ``episodes`` fresh CE-MAPPO episodes (seed ``seed``)
+    in which the pi_s of ``distill_dir`` (the one pi_f was imitated under) acts."""
+    pi_f, _ = load(run_dir, distill_dir, device)
+    student, student_record = distill.load(distill_dir, device=device)
+    env_config = FMAConfig.from_dict(student_record.env or {})
+    demos = collect_demonstrations(
+        env_config, actor_policy(student), episodes, seed, device, pi_f.features
+    )
+    return agreement_report(pi_f, demos, Tables(env_config, device))

@@ -1,39 +1,57 @@
-"""Stage 3, policy imitation: data, reports on hand-built data, training, artifact, resume."""
+"""Stage imitate, policy imitation: data, reports on hand-built data, training, artifact, resume."""
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import pytest
 import torch
 
-from iamappo.common.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
-from iamappo.common.config import ConfigError
+import iamappo.common.run
+from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact, state_bytes, write_artifact
+from iamappo.common.checkpoint import latest_checkpoint, load_checkpoint
+from iamappo.common.errors import CheckpointError, ConfigError, TrainingError
+from iamappo.common.networks import GaussianActor
 from iamappo.common.runlog import read_csv
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.env.core import Tables
-from iamappo.hierarchy.rollout import heuristic_policy, random_policy
+from iamappo.hierarchy.rollout import actor_policy, heuristic_policy, random_policy
 from iamappo.hierarchy.rules import (
     DivisionPolicy,
     LearnedRule,
     division_feature_dim,
     division_features,
 )
-from iamappo.mappo.trainer import TrainingError
-from iamappo.stages import imitate as imitation
+from iamappo.stages import distill, imitate
+from iamappo.stages.distill import DistillConfig
 from iamappo.stages.imitate import (
     Demonstrations,
-    ImitationConfig,
+    ImitateConfig,
     agreement_report,
     collect_demonstrations,
-    load_division,
     lost_teammates,
-    train_imitation,
 )
 
 # short episodes with the pursuer 1-6 m away: both patterns occur, little chatter
 EASY = FMAConfig(episode_length=10, adversary_init_distance=(1.0, 6.0))
-UPSTREAM = {"meta": {"stage": "scripted"}, "weights_sha256": "0" * 64, "path": "/somewhere"}
+
+
+def make_student(out: Path, env: FMAConfig, seed: int = 0) -> Path:
+    """A distill artifact: pi_s an untrained GaussianActor (near-zero mean actions)."""
+    torch.manual_seed(seed)
+    actor = GaussianActor(env.team_obs_dim, 2, (16,), init_log_std=-0.5)
+    write_artifact(
+        out,
+        stage="distill",
+        kind="actor",
+        files={WEIGHTS: state_bytes(actor)},
+        config=DistillConfig().to_dict(),
+        upstream={},
+        env=env.to_dict(),
+        network=actor.spec(),
+    )
+    return out
 
 
 class Constant(DivisionPolicy):
@@ -51,12 +69,17 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def easy_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    config = ImitationConfig(
+def easy_student(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_student(tmp_path_factory.mktemp("distill"), EASY)
+
+
+@pytest.fixture(scope="module")
+def easy_run(tmp_path_factory: pytest.TempPathFactory, easy_student: Path) -> Path:
+    config = ImitateConfig(
         episodes=128, heldout_episodes=64, epochs=30, batch_size=256, lr=3e-3, seed=0
     )
-    out = tmp_path_factory.mktemp("il")
-    return train_imitation(config, EASY, heuristic_policy, out, UPSTREAM, progress=False)
+    out = tmp_path_factory.mktemp("imitate")
+    return imitate.train(config, easy_student, out, progress=False)
 
 
 def test_demonstrations_hold_the_central_rules_instructions() -> None:
@@ -108,7 +131,7 @@ def test_imitation_learns_the_central_rule_on_an_easy_dataset(easy_run: Path) ->
     assert rows["step"] == [float(e) for e in range(1, 31)]
     assert rows["loss/train"][-1] < 0.25 * rows["loss/train"][0]
     assert rows["loss/heldout"][-1] < 0.5 * rows["loss/heldout"][0]
-    report = json.loads((easy_run / "division.json").read_text())["report"]
+    report = read_artifact(easy_run, stage="imitate", kind="division_policy").info
     majority = max(report["share/F8"], report["share/F4"])
     assert 0.2 < report["share/F4"] < 0.8  # both patterns are in the held-out episodes
     assert report["agreement"] >= 0.9 and report["agreement"] > majority + 0.2
@@ -116,9 +139,14 @@ def test_imitation_learns_the_central_rule_on_an_easy_dataset(easy_run: Path) ->
     assert 0.0 <= report["lost/pi_f"] <= 1.0
 
 
-def test_the_division_artifact_round_trips(easy_run: Path) -> None:
-    pi_f, meta = load_division(easy_run, expected_upstream={**UPSTREAM, "path": "/moved"})
-    assert meta["upstream"] == UPSTREAM and meta["imitation"]["episodes"] == 128
+def test_the_division_policy_artifact_round_trips(
+    easy_run: Path, easy_student: Path, tmp_path: Path
+) -> None:
+    moved = Path(shutil.copytree(easy_student, tmp_path / "moved"))  # a path is no identity
+    pi_f, record = imitate.load(easy_run, distill_dir=moved)
+    assert record.upstream == {"distill": read_artifact(easy_student).identity()}
+    assert record.config["episodes"] == 128 and record.env == EASY.to_dict()
+    assert record.network == pi_f.spec() and pi_f.features == "o+rule"
     tree, _, epoch = load_checkpoint(latest_checkpoint(easy_run))
     assert epoch == 30
     saved = pi_f.state_dict()
@@ -127,32 +155,30 @@ def test_the_division_artifact_round_trips(easy_run: Path) -> None:
     # the loaded pi_f decides in an env like the trained one
     env = FMAEnv(EASY, num_envs=2, seed=9)
     assert LearnedRule(pi_f)(env).shape == (2, 8)
+    # evaluate: the agreement report on fresh episodes under the same pi_s
+    report = imitate.evaluate(easy_run, easy_student, episodes=8, seed=7)
+    assert report.keys() == record.info.keys() and 0.0 <= report["agreement"] <= 1.0
 
 
 def test_a_mismatched_upstream_or_damaged_artifact_is_refused(easy_run: Path, tmp_path: Path):
-    other = {**UPSTREAM, "weights_sha256": "1" * 64}
-    with pytest.raises(CheckpointError, match=r"division\.json.*weights_sha256.*train_imitation"):
-        load_division(easy_run, expected_upstream=other)
-    damaged = tmp_path / "damaged"
-    damaged.mkdir()
-    for name in ("division.json", "division.safetensors"):
-        (damaged / name).write_bytes((easy_run / name).read_bytes())
-    data = bytearray((damaged / "division.safetensors").read_bytes())
+    other = make_student(tmp_path / "other", EASY, seed=1)
+    with pytest.raises(CheckpointError, match=r"low-level policy.*not the one recorded"):
+        imitate.load(easy_run, distill_dir=other)
+    damaged = Path(shutil.copytree(easy_run, tmp_path / "damaged"))
+    data = bytearray((damaged / WEIGHTS).read_bytes())
     data[-1] ^= 1
-    (damaged / "division.safetensors").write_bytes(bytes(data))
-    with pytest.raises(CheckpointError, match=r"division\.safetensors: sha256"):
-        load_division(damaged)
-    with pytest.raises(CheckpointError, match="run the imitation stage"):
-        load_division(tmp_path / "nothing")
+    (damaged / WEIGHTS).write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"weights\.safetensors is corrupt.*sha256"):
+        imitate.load(damaged)
+    with pytest.raises(CheckpointError, match="not a directory"):
+        imitate.load(tmp_path / "nothing")
     for name, features in (("no_features", None), ("unknown", "beta")):
-        bad = tmp_path / name
-        bad.mkdir()
-        (bad / "division.safetensors").write_bytes((easy_run / "division.safetensors").read_bytes())
-        meta = json.loads((easy_run / "division.json").read_text())
-        meta["architecture"]["features"] = features
-        (bad / "division.json").write_text(json.dumps(meta))
-        with pytest.raises(CheckpointError, match=r"division\.json.*feature set.*re-run the imit"):
-            load_division(bad)
+        bad = Path(shutil.copytree(easy_run, tmp_path / name))
+        record = json.loads((bad / RECORD).read_text())
+        record["network"]["features"] = features
+        (bad / RECORD).write_text(json.dumps(record))
+        with pytest.raises(CheckpointError, match=r"artifact\.json.*feature set.*imitate stage"):
+            imitate.load(bad)
 
 
 def test_bad_configs_name_the_field() -> None:
@@ -165,51 +191,62 @@ def test_bad_configs_name_the_field() -> None:
         ("checkpoint_every", 0),
         ("features", "beta"),
     ):
-        with pytest.raises(ConfigError, match=rf"ImitationConfig\.{field}="):
-            ImitationConfig(**{field: value})
+        with pytest.raises(ConfigError, match=rf"ImitateConfig\.{field}="):
+            ImitateConfig(**{field: value})
     with pytest.raises(ConfigError, match="valid fields are"):
-        ImitationConfig.from_dict({"epoch": 3})
+        ImitateConfig.from_dict({"epoch": 3})
 
 
 def test_the_paper_literal_feature_set_round_trips(tmp_path: Path) -> None:
-    config = ImitationConfig(episodes=4, heldout_episodes=2, epochs=1, features="o")
-    run = train_imitation(config, EASY, heuristic_policy, tmp_path, UPSTREAM, progress=False)
-    pi_f, meta = load_division(run)
-    assert pi_f.features == meta["architecture"]["features"] == "o"
+    config = ImitateConfig(episodes=4, heldout_episodes=2, epochs=1, features="o")
+    student = make_student(tmp_path / "distill", EASY)
+    run = imitate.train(config, student, tmp_path / "imitate", progress=False)
+    pi_f, record = imitate.load(run)
+    assert pi_f.features == record.network["features"] == "o"
     assert pi_f.in_dim == division_feature_dim(8, 2, "o") == 43
     env = FMAEnv(EASY, num_envs=2, seed=9)
     assert LearnedRule(pi_f)(env).shape == (2, 8)
 
 
-TINY = ImitationConfig(episodes=8, heldout_episodes=4, epochs=4, batch_size=64, checkpoint_every=1)
+TINY = ImitateConfig(episodes=8, heldout_episodes=4, epochs=4, batch_size=64, checkpoint_every=1)
 TINY_ENV = FMAConfig(episode_length=8, adversary_init_distance=(1.0, 6.0))
 
 
+def test_the_student_acts_while_the_central_rule_decides(tmp_path: Path) -> None:
+    student_dir = make_student(tmp_path / "distill", TINY_ENV)
+    run = imitate.train(TINY.replace(epochs=1), student_dir, tmp_path / "imitate", progress=False)
+    student, _ = distill.load(student_dir)
+    demos = collect_demonstrations(TINY_ENV, actor_policy(student), 4, TINY.seed + 1)
+    expected = agreement_report(imitate.load(run)[0], demos, Tables(TINY_ENV))
+    recorded = read_artifact(run).info  # held out: 4 episodes of seed + 1 under pi_s
+    assert recorded.keys() == expected.keys()
+    for key, value in expected.items():
+        assert recorded[key] == value or (math.isnan(recorded[key]) and math.isnan(value)), key
+
+
 def test_kill_and_resume_equals_uninterrupted(tmp_path: Path, monkeypatch) -> None:
-    whole = train_imitation(
-        TINY, TINY_ENV, heuristic_policy, tmp_path / "a", UPSTREAM, False, False
-    )
+    student = make_student(tmp_path / "distill", TINY_ENV)
+    whole = imitate.train(TINY, student, tmp_path / "a", False, False)
     saves = {"n": 0}
-    real_save = imitation.save_checkpoint
+    real_save = iamappo.common.run.save_checkpoint
 
     def save_then_die(*args, **kwargs):
-        real_save(*args, **kwargs)
+        saved = real_save(*args, **kwargs)
         saves["n"] += 1
         if saves["n"] == 2:
             raise KeyboardInterrupt  # the process stops right after epoch 2's checkpoint
+        return saved
 
-    monkeypatch.setattr(imitation, "save_checkpoint", save_then_die)
+    monkeypatch.setattr(iamappo.common.run, "save_checkpoint", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        train_imitation(TINY, TINY_ENV, heuristic_policy, tmp_path / "b", UPSTREAM, False, False)
-    monkeypatch.setattr(imitation, "save_checkpoint", real_save)
-    assert not (tmp_path / "b" / "division.json").exists()
+        imitate.train(TINY, student, tmp_path / "b", False, False)
+    monkeypatch.setattr(iamappo.common.run, "save_checkpoint", real_save)
+    assert not (tmp_path / "b" / RECORD).exists()
     with pytest.raises(TrainingError, match="resume=True"):
-        train_imitation(TINY, TINY_ENV, heuristic_policy, tmp_path / "b", UPSTREAM, False, False)
+        imitate.train(TINY, student, tmp_path / "b", False, False)
     with pytest.raises(CheckpointError, match="lr"):
-        train_imitation(
-            TINY.replace(lr=1e-4), TINY_ENV, heuristic_policy, tmp_path / "b", UPSTREAM, True, False
-        )
-    moved = {**UPSTREAM, "path": "/moved"}  # the student's directory moved: still the same
-    resumed = train_imitation(TINY, TINY_ENV, heuristic_policy, tmp_path / "b", moved, True, False)
-    for name in ("division.safetensors", "metrics.csv"):
+        imitate.train(TINY.replace(lr=1e-4), student, tmp_path / "b", True, False)
+    moved = shutil.copytree(student, tmp_path / "moved")  # the student moved: still the same
+    resumed = imitate.train(TINY, moved, tmp_path / "b", True, False)
+    for name in (WEIGHTS, RECORD, "metrics.csv"):
         assert (whole / name).read_bytes() == (resumed / name).read_bytes(), name

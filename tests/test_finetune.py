@@ -1,4 +1,5 @@
-"""Alternative training (stage 4) and the six methods as compositions of the stages' artifacts."""
+"""Stage finetune (alternative training) and the six methods as compositions of the stages'
+artifacts."""
 
 from __future__ import annotations
 
@@ -8,10 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from iamappo.common.artifact import artifact_id, save_actor
-from iamappo.common.checkpoint import CheckpointError
+from iamappo.common.artifact import WEIGHTS, read_artifact, state_bytes, write_artifact
+from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
-from iamappo.env.config import ConfigError, FMAConfig
+from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
 from iamappo.evaluation.methods import METHODS, Artifacts, build, method
 from iamappo.hierarchy.rollout import rollout
@@ -24,9 +25,10 @@ from iamappo.hierarchy.rules import (
     division_feature_dim,
 )
 from iamappo.mappo.config import MAPPOConfig
-from iamappo.stages.distill import load_student
-from iamappo.stages.finetune import FinetuneConfig, at_reward, finetune, load_finetuned
-from iamappo.stages.imitate import load_division, save_division
+from iamappo.stages import distill, finetune, imitate
+from iamappo.stages.distill import DistillConfig
+from iamappo.stages.finetune import FinetuneConfig, at_reward
+from iamappo.stages.imitate import ImitateConfig
 
 ENV = FMAConfig(episode_length=10)
 TINY = MAPPOConfig(
@@ -43,22 +45,43 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_student(path: Path, seed: int = 0) -> Path:
+    """A distill artifact: pi_s an untrained GaussianActor."""
     torch.manual_seed(seed)
     actor = GaussianActor(ENV.team_obs_dim, 2, (16, 16), init_log_std=-0.5)
-    return save_actor(path, actor, {"stage": "student", "env": ENV.to_dict(), "teachers": {}})
+    write_artifact(
+        path,
+        stage="distill",
+        kind="actor",
+        files={WEIGHTS: state_bytes(actor)},
+        config=DistillConfig().to_dict(),
+        upstream={},
+        env=ENV.to_dict(),
+        network=actor.spec(),
+    )
+    return path
 
 
-def make_division(path: Path, student: Path, seed: int = 0) -> Path:
+def make_pi_f(path: Path, student: Path, seed: int = 0) -> Path:
+    """An imitate artifact: an untrained pi_f, recorded as imitated under ``student``."""
     torch.manual_seed(seed)
     pi_f = DivisionPolicy(
         division_feature_dim(ENV.num_agents, ENV.num_formations), ENV.num_formations, (16,)
     )
-    save_division(path, pi_f, {"stage": "imitation", "upstream": artifact_id(student)})
+    write_artifact(
+        path,
+        stage="imitate",
+        kind="division_policy",
+        files={WEIGHTS: state_bytes(pi_f)},
+        config=ImitateConfig().to_dict(),
+        upstream={"distill": read_artifact(student).identity()},
+        env=ENV.to_dict(),
+        network=pi_f.spec(),
+    )
     return path
 
 
-def config(division: str, **kw) -> FinetuneConfig:
-    return FinetuneConfig(division=division, mappo=TINY, **kw)
+def config(rule: str, **kw) -> FinetuneConfig:
+    return FinetuneConfig(rule=rule, mappo=TINY, **kw)
 
 
 def test_at_reward_adds_R_at_to_R_per_env() -> None:
@@ -74,8 +97,8 @@ def test_at_reward_adds_R_at_to_R_per_env() -> None:
 
 def test_finetune_under_il_leaves_pi_f_untouched_and_moves_pi_s(tmp_path: Path) -> None:
     student = make_student(tmp_path / "student")
-    division = make_division(tmp_path / "division", student)
-    before = {k: v.clone() for k, v in load_division(division)[0].state_dict().items()}
+    pi_f_dir = make_pi_f(tmp_path / "imitate", student)
+    before = {k: v.clone() for k, v in imitate.load(pi_f_dir)[0].state_dict().items()}
 
     seen: list[LearnedRule] = []
     original = LearnedRule.__call__
@@ -86,7 +109,7 @@ def test_finetune_under_il_leaves_pi_f_untouched_and_moves_pi_s(tmp_path: Path) 
 
     LearnedRule.__call__ = spy
     try:
-        out = finetune(config("il"), student, tmp_path / "ia", division, progress=False)
+        out = finetune.train(config("il"), student, tmp_path / "ia", pi_f_dir, progress=False)
     finally:
         LearnedRule.__call__ = original
     assert seen, "the learned rule was not used to pick patterns"
@@ -95,43 +118,52 @@ def test_finetune_under_il_leaves_pi_f_untouched_and_moves_pi_s(tmp_path: Path) 
     after = dict(seen[0].policy.state_dict())
     for key, value in before.items():
         assert torch.equal(after[key], value), key
-    tuned, meta = load_finetuned(out, student, division)
-    original_actor = load_student(student)[0].state_dict()
+    tuned, record = finetune.load(out, student, pi_f_dir, rule="il")
+    original_actor = distill.load(student)[0].state_dict()
     changed = any(
         not torch.equal(v, original_actor[k]) for k, v in tuned.state_dict().items() if "mean" in k
     )
     assert changed, "fine-tuning did not move pi_s"
-    assert meta["finetune"]["division"] == "il"
+    assert record.stage == "finetune" and record.kind == "actor"
+    assert record.config == config("il").to_dict()  # as given: what the cache compares
+    assert record.network["hidden_sizes"] == [16, 16]  # the actor is pi_s's network
+    assert record.upstream == {
+        "distill": read_artifact(student).identity(),
+        "imitate": read_artifact(pi_f_dir).identity(),
+    }
     assert (out / "metrics.csv").read_text().splitlines()[0].count("episode/R_at") == 1
 
 
 def test_finetuned_artifact_refuses_another_student_or_pi_f(tmp_path: Path) -> None:
     student = make_student(tmp_path / "student")
-    division = make_division(tmp_path / "division", student)
-    out = finetune(config("il"), student, tmp_path / "ia", division, progress=False)
+    pi_f_dir = make_pi_f(tmp_path / "imitate", student)
+    out = finetune.train(config("il"), student, tmp_path / "ia", pi_f_dir, progress=False)
     other = make_student(tmp_path / "other", seed=1)
-    with pytest.raises(CheckpointError, match="fine-tuned from student"):
-        load_finetuned(out, other)
-    other_division = make_division(tmp_path / "division2", student, seed=1)
-    with pytest.raises(CheckpointError, match="fine-tuned under pi_f"):
-        load_finetuned(out, student, other_division)
+    with pytest.raises(CheckpointError, match=r"fine-tuned from\) given is not the one recorded"):
+        finetune.load(out, other)
+    other_pi_f = make_pi_f(tmp_path / "imitate2", student, seed=1)
+    with pytest.raises(CheckpointError, match=r"fine-tuned under\) given is not the one recorded"):
+        finetune.load(out, student, other_pi_f)
+    with pytest.raises(CheckpointError, match="fine-tuned under rule 'il', not 'ce'"):
+        finetune.load(out, rule="ce")
     # pi_f imitated under another student is refused before any training
-    with pytest.raises(CheckpointError, match="another low-level policy"):
-        finetune(config("il"), other, tmp_path / "ia2", division, progress=False)
+    with pytest.raises(CheckpointError, match="low-level policy"):
+        finetune.train(config("il"), other, tmp_path / "ia2", pi_f_dir, progress=False)
+    assert not (tmp_path / "ia2").exists()
 
 
 def test_finetune_refuses_bad_configs(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="division"):
-        FinetuneConfig(division="lf")
+    with pytest.raises(ConfigError, match=r"FinetuneConfig\.rule='lf'"):
+        FinetuneConfig(rule="lf")
     with pytest.raises(ConfigError, match="reward"):
         FinetuneConfig(reward="R_f")
     with pytest.raises(ConfigError, match="w_at"):
         FinetuneConfig(w_at=-1.0)
     with pytest.raises(ConfigError, match="unknown FinetuneConfig field"):
-        FinetuneConfig.from_dict({"divison": "ce"})
+        FinetuneConfig.from_dict({"division": "ce"})  # renamed: rule
     student = make_student(tmp_path / "student")
-    with pytest.raises(ConfigError, match="division_dir"):
-        finetune(config("il"), student, tmp_path / "x", None, progress=False)
+    with pytest.raises(ConfigError, match="imitate_dir"):
+        finetune.train(config("il"), student, tmp_path / "x", None, progress=False)
     c = config("ce", w_at=0.5)
     assert FinetuneConfig.from_dict(c.to_dict()) == c
     # a partial mappo section (the CLI's mappo.k=v) keeps the fine-tuning defaults
@@ -143,10 +175,10 @@ def test_finetune_refuses_bad_configs(tmp_path: Path) -> None:
 
 def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
     student = make_student(tmp_path / "student")
-    division = make_division(tmp_path / "division", student)
-    at_ce = finetune(config("ce"), student, tmp_path / "at", progress=False)
-    at_il = finetune(config("il"), student, tmp_path / "ia", division, progress=False)
-    artifacts = Artifacts(student=student, division=division, at_ce=at_ce, at_il=at_il)
+    pi_f_dir = make_pi_f(tmp_path / "imitate", student)
+    at_ce = finetune.train(config("ce"), student, tmp_path / "at", progress=False)
+    at_il = finetune.train(config("il"), student, tmp_path / "ia", pi_f_dir, progress=False)
+    artifacts = Artifacts(distill=student, imitate=pi_f_dir, finetune_ce=at_ce, finetune_il=at_il)
     kinds = {
         "RAN": RandomRule,
         "CE": CentralRule,
@@ -169,11 +201,11 @@ def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
     torch.testing.assert_close(actions["CE"], actions["IL"])
     assert not torch.allclose(actions["CE"], actions["AT"])
     assert not torch.allclose(actions["AT"], actions["IA"])
-    swapped = dataclasses.replace(artifacts, at_ce=at_il, at_il=at_ce)
-    with pytest.raises(CheckpointError, match="fine-tuned under division 'il', not 'ce'"):
+    swapped = dataclasses.replace(artifacts, finetune_ce=at_il, finetune_il=at_ce)
+    with pytest.raises(CheckpointError, match="fine-tuned under rule 'il', not 'ce'"):
         build("AT", swapped)
     assert method("ia-mappo").name == "IA"
     with pytest.raises(ValueError, match="expected one of"):
         method("XX")
-    with pytest.raises(ValueError, match="needs the at_il artifact"):
-        build("IA", dataclasses.replace(artifacts, at_il=None))
+    with pytest.raises(ValueError, match="needs the finetune_il artifact"):
+        build("IA", dataclasses.replace(artifacts, finetune_il=None))

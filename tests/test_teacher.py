@@ -1,0 +1,127 @@
+"""The teacher stage: artifact round trip, evaluation, CLI, config errors."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from iamappo.cli import main
+from iamappo.common.artifact import RECORD, WEIGHTS
+from iamappo.common.config import load_config
+from iamappo.common.errors import CheckpointError, ConfigError
+from iamappo.env import FMAConfig
+from iamappo.mappo import MAPPOConfig
+from iamappo.stages import teacher
+from iamappo.stages.teacher import TeacherConfig
+
+TINY = TeacherConfig(
+    formation=4,
+    env=FMAConfig(episode_length=8),
+    mappo=MAPPOConfig(
+        num_envs=4,
+        rollout_steps=8,
+        total_env_steps=64,
+        update_epochs=1,
+        num_minibatches=2,
+        hidden_sizes=(8,),
+    ),
+)
+
+
+def test_teacher_artifact_round_trips_and_evaluates(tmp_path: Path) -> None:
+    out = teacher.train(TINY, tmp_path / "f4", progress=False)
+    actor, record = teacher.load(out)
+    assert record.stage == "teacher" and record.kind == "actor" and record.upstream == {}
+    assert record.config["formation"] == 4 and record.env == TINY.env.to_dict()
+    assert TeacherConfig.from_dict(record.config) == TINY
+    assert record.network == actor.spec() == {"obs_dim": 34, "act_dim": 2, "hidden_sizes": [8]}
+    results = teacher.evaluate(out, episodes=5, seed=0)
+    assert set(results) == {"teacher", "scripted", "random"}
+    for summary in results.values():
+        assert summary["episodes"] == 5 and 0.0 <= summary["formation_ok"] <= 1.0
+    # the same seeds for every policy: the scripted controller beats random actions here too
+    assert results["scripted"]["R"] > results["random"]["R"]
+    assert torch.isfinite(actor.log_std).all()
+    assert sorted(p.name for p in out.iterdir()) == [
+        RECORD,
+        "checkpoints",
+        "metrics.csv",
+        "tensorboard",
+        WEIGHTS,
+    ]
+
+
+def test_a_damaged_policy_is_refused(tmp_path: Path) -> None:
+    out = teacher.train(TINY, tmp_path / "f4", progress=False)
+    weights = (out / WEIGHTS).read_bytes()
+    (out / WEIGHTS).write_bytes(b"not a safetensors file")
+    with pytest.raises(CheckpointError, match="run the stage again"):
+        teacher.load(out)
+    (out / WEIGHTS).write_bytes(weights)
+    record = json.loads((out / RECORD).read_text())
+    record["config"]["mappo"]["hidden_sizes"] = [16]
+    (out / RECORD).write_text(json.dumps(record))
+    with pytest.raises(CheckpointError, match="contradicts itself"):
+        teacher.load(out)
+
+
+def test_formation_must_be_one_of_the_envs() -> None:
+    with pytest.raises(ConfigError, match=r"TeacherConfig\.formation=3"):
+        TeacherConfig(formation=3)
+
+
+def test_overrides_go_to_their_section() -> None:
+    overrides = ["formation=4", "env.episode_length=50", "mappo.num_envs=8"]
+    config = load_config(TeacherConfig, None, overrides)
+    assert config.env.episode_length == 50 and config.mappo.num_envs == 8
+    assert config.formation == 4
+    # a bare key that names one field of one section goes to that section
+    assert load_config(TeacherConfig, None, ["episode_length=50"]).env.episode_length == 50
+    with pytest.raises(ConfigError, match="num_env"):
+        load_config(TeacherConfig, None, ["mappo.num_env=8"])
+
+
+def test_cli_trains_resumes_and_evaluates(tmp_path: Path, capsys) -> None:
+    args = [
+        "teacher",
+        "--formation",
+        "8",
+        "--out",
+        str(tmp_path / "f8"),
+        "env.episode_length=8",
+        "mappo.num_envs=4",
+        "mappo.rollout_steps=8",
+        "mappo.total_env_steps=64",
+        "mappo.num_minibatches=2",
+        "mappo.update_epochs=1",
+    ]
+    assert main(args) == 0
+    assert main(args) == 1  # the directory holds a run: refused without --resume
+    assert "already holds a run" in capsys.readouterr().err
+    assert main([*args, "--resume"]) == 0  # nothing left to do, still writes the policy
+    run = ["evaluate-teacher", "--run", str(tmp_path / "f8"), "--episodes", "3"]
+    assert main(run) == 0
+    table = capsys.readouterr().out
+    assert "teacher" in table and "scripted" in table and "random" in table
+    assert main(["evaluate-teacher", "--run", str(tmp_path / "missing")]) == 2
+
+
+def test_a_teacher_can_optimise_one_reward_term_alone(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"TeacherConfig\.reward='R_x'"):
+        TeacherConfig(reward="R_x")
+    config = TeacherConfig.from_dict({**TINY.to_dict(), "reward": "R_e"})
+    out = teacher.train(config, tmp_path / "r_e", progress=False)
+    _, record = teacher.load(out)
+    assert record.config["reward"] == "R_e"
+
+
+@pytest.mark.slow
+def test_an_f4_teacher_beats_random_actions(tmp_path: Path) -> None:
+    # ~2.5 min on 2 cores; shorter runs pass through a phase where the swarm flees out of the area
+    config = TeacherConfig(formation=4, mappo=MAPPOConfig(total_env_steps=1_000_000))
+    out = teacher.train(config, tmp_path / "f4", progress=False)
+    results = teacher.evaluate(out, episodes=100, seed=7)
+    teacher_row, rand = results["teacher"], results["random"]
+    assert teacher_row["R"] > 0.7 * rand["R"]  # at least 30 % less penalty
+    assert teacher_row["collisions"] < 0.5 * rand["collisions"]
