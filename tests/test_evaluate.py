@@ -12,33 +12,53 @@ import pytest
 import torch
 from PIL import Image
 
-from iamappo.common.artifact import artifact_id, save_actor
+from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact, state_bytes, write_artifact
+from iamappo.common.errors import CheckpointError, ConfigError
+from iamappo.common.files import sha256_file
 from iamappo.common.networks import GaussianActor
+from iamappo.common.stats import mean_ci95
 from iamappo.env.config import FMAConfig
 from iamappo.evaluation import evaluate
 from iamappo.evaluation.evaluate import (
+    FILES,
     METRIC_FIELDS,
     TEXT_FIELDS,
     MethodResult,
-    communication_table,
     evaluate_methods,
-    mean_ci95,
+    read_metrics,
     validate_metrics,
     write,
 )
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.render import render_method
+from iamappo.evaluation.report import communication_markdown
 from iamappo.hierarchy import comm
 from iamappo.hierarchy.rollout import rollout
 from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim
+from iamappo.stages.distill import DistillConfig
 from iamappo.stages.finetune import FinetuneConfig
-from iamappo.stages.imitate import save_division
+from iamappo.stages.imitate import ImitateConfig
 
 ENV = FMAConfig(episode_length=10)
 E = 8
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "evaluation.md"
 
 pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def record(path: Path, stage: str, kind: str, module: torch.nn.Module, config, upstream) -> Path:
+    """``module`` written as the artifact of ``stage``, as that stage's ``train`` records it."""
+    write_artifact(
+        path,
+        stage=stage,
+        kind=kind,
+        files={WEIGHTS: state_bytes(module)},
+        config=config,
+        upstream=upstream,
+        env=ENV.to_dict(),
+        network=module.spec(),
+    )
+    return path
 
 
 @pytest.fixture(scope="module")
@@ -48,27 +68,32 @@ def artifacts(tmp_path_factory: pytest.TempPathFactory) -> Artifacts:
     root = tmp_path_factory.mktemp("artifacts")
     torch.manual_seed(0)
     actor = GaussianActor(ENV.team_obs_dim, 2, (16, 16), init_log_std=-0.5)
-    student = save_actor(
-        root / "student", actor, {"stage": "student", "env": ENV.to_dict(), "teachers": {}}
-    )
+    student = record(root / "distill", "distill", "actor", actor, DistillConfig().to_dict(), {})
+    student_id = read_artifact(student).identity()
     pi_f = DivisionPolicy(
         division_feature_dim(ENV.num_agents, ENV.num_formations), ENV.num_formations, (16,)
     )
-    save_division(root / "division", pi_f, {"stage": "imitation", "upstream": artifact_id(student)})
-    division_meta = json.loads((root / "division" / "division.json").read_text())
+    imitated = record(
+        root / "imitate",
+        "imitate",
+        "division_policy",
+        pi_f,
+        ImitateConfig().to_dict(),
+        {"distill": student_id},
+    )
     tuned = {}
-    for name, under in (("at_ce", None), ("at_il", division_meta["weights_sha256"])):
-        meta = {
-            "stage": "finetune",
-            "env": ENV.to_dict(),
-            "finetune": FinetuneConfig(division="ce" if under is None else "il").to_dict(),
-            "student": {k: v for k, v in artifact_id(student).items() if k != "path"},
-            "division_policy": None
-            if under is None
-            else {"stage": "imitation", "weights_sha256": under},
-        }
-        tuned[name] = save_actor(root / name, actor, meta)
-    return Artifacts(student, root / "division", tuned["at_ce"], tuned["at_il"])
+    for rule in ("ce", "il"):
+        # as finetune.train records it: the trainer's hidden sizes are the student's
+        config = FinetuneConfig(rule=rule).replace(mappo={"hidden_sizes": (16, 16)})
+        upstream = {"distill": student_id}
+        if rule == "il":
+            upstream["imitate"] = read_artifact(imitated).identity()
+        tuned[rule] = record(
+            root / f"finetune_{rule}", "finetune", "actor", actor, config.to_dict(), upstream
+        )
+    return Artifacts(
+        distill=student, imitate=imitated, finetune_ce=tuned["ce"], finetune_il=tuned["il"]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -76,8 +101,8 @@ def evaluated(artifacts: Artifacts):
     """All six methods on E episodes, and each method's episode recorded whole."""
     recorded = []
 
-    def recording_rollout(env, policy, division, seed=None, record=False):
-        episode = rollout(env, policy, division, seed=seed, record=True)
+    def recording_rollout(env, policy, rule, seed=None, record=False):
+        episode = rollout(env, policy, rule, seed=seed, record=True)
         recorded.append(episode)
         return episode
 
@@ -153,19 +178,23 @@ def test_communication_equals_the_papers_formulas(evaluated) -> None:
     heard = torch.stack(episodes["IL"].neighbours[:-1]).sum((0, 2, 3)).to(torch.float64)
     assert torch.equal(result.methods["IL"].communication.down, heard * 4)
     assert result.methods["IL"].metrics()["comm_up_kB"] == 0.0
-    table = communication_table(result)
-    assert "| CE-MAPPO | 0.72 | 0.01 | 0.73 | CE/RAN-MAPPO | 11.70 | 1.44 | 13.14 |" in table
-    assert "| IL-MAPPO | - |" in table
+    table = communication_markdown(result.to_dict()["methods"])
+    assert "| CE | 0.72 | 0.01 | 0.73 | CE/RAN-MAPPO | 11.70 | 1.44 | 13.14 |" in table
+    assert "| IL | - |" in table
 
 
-def test_files_round_trip_and_validate(evaluated, tmp_path: Path) -> None:
+def test_files_round_trip_and_validate(artifacts: Artifacts, evaluated, tmp_path: Path) -> None:
     result, _ = evaluated
     paths = write(result, tmp_path / "eval")
     doc = json.loads(paths["json"].read_text())
     validate_metrics(doc)
     assert doc == json.loads(json.dumps(result.to_dict()))
-    assert doc["artifacts"]["student"]["stage"] == "student"
-    assert doc["artifacts"]["division"]["stage"] == "imitation"
+    stages = {"distill": "distill", "imitate": "imitate"}
+    stages |= {"finetune_ce": "finetune", "finetune_il": "finetune"}
+    for field, stage in stages.items():
+        identity = doc["artifacts"][field]
+        assert identity == read_artifact(getattr(artifacts, field)).identity()
+        assert identity["stage"] == stage and set(identity) == {"stage", "kind", "files"}
     assert FMAConfig.from_dict(doc["env"]) == ENV
     rows = list(csv.DictReader(paths["csv"].open()))
     assert [r["method"] for r in rows] == list(METHODS)
@@ -175,6 +204,49 @@ def test_files_round_trip_and_validate(evaluated, tmp_path: Path) -> None:
     assert len(table) == 2 + len(METHODS)
     assert [line.split(" | ")[0] for line in table[2:]] == [f"| {m}" for m in METHODS]
     assert not list((tmp_path / "eval").glob(".*tmp*"))
+
+
+def test_write_records_the_files_and_what_was_evaluated(
+    artifacts: Artifacts, evaluated, tmp_path: Path
+) -> None:
+    result, _ = evaluated
+    out = tmp_path / "eval"
+    write(result, out)
+    got = read_artifact(out, stage="evaluate", kind="metrics")
+    assert sorted(p.name for p in out.iterdir()) == sorted([*FILES, RECORD])
+    assert got.files == {name: sha256_file(out / name) for name in FILES}
+    assert got.config == {"episodes": E, "seed": 7, "methods": list(METHODS)}
+    assert got.upstream == {
+        field: read_artifact(getattr(artifacts, field)).identity()
+        for field in ("distill", "imitate", "finetune_ce", "finetune_il")
+    }
+    assert FMAConfig.from_dict(got.env) == ENV
+    # another evaluation binds its own episodes, seed and methods, and only the artifacts given
+    other = evaluate_methods(Artifacts(artifacts.distill), ["lf", "CE"], episodes=2, seed=3)
+    write(other, tmp_path / "other")
+    again = read_artifact(tmp_path / "other", stage="evaluate", kind="metrics")
+    assert again.config == {"episodes": 2, "seed": 3, "methods": ["LF", "CE"]}
+    assert again.upstream == {"distill": read_artifact(artifacts.distill).identity()}
+
+
+def test_read_metrics_refuses_a_metrics_json_altered_after_writing(
+    artifacts: Artifacts, evaluated, tmp_path: Path
+) -> None:
+    result, _ = evaluated
+    out = tmp_path / "eval"
+    write(result, out)
+    assert read_metrics(out) == json.loads(json.dumps(result.to_dict()))
+    doc = json.loads((out / "metrics.json").read_text())
+    doc["methods"]["IA"]["R_per_episode"] += 1.0  # still valid under the schema
+    validate_metrics(doc)
+    (out / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
+    with pytest.raises(CheckpointError, match=r"metrics\.json is corrupt or from another run"):
+        read_metrics(out)
+    with pytest.raises(CheckpointError, match="holds a 'distill' artifact"):
+        read_metrics(artifacts.distill)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CheckpointError, match=r"artifact\.json is missing"):
+        read_metrics(tmp_path / "empty")
 
 
 def _corrupt(doc: dict, path: str, value) -> dict:
@@ -195,14 +267,19 @@ def _corrupt(doc: dict, path: str, value) -> dict:
     [
         ("seed", KeyError, "seed is missing"),
         ("schema", "other", "schema is 'other'"),
-        ("version", 2, "version is 2"),
+        ("version", 1, "version is 1"),
         ("methods.CE.R_per_step", KeyError, "methods.CE.R_per_step is missing"),
         ("methods.IA.R_per_episode", math.nan, "methods.IA.R_per_episode is nan"),
         ("methods.LF.comm_down_kB", math.inf, "methods.LF.comm_down_kB is inf"),
         ("methods.CE.R_per_episode_ci95", -1.0, "methods.CE.R_per_episode_ci95 is -1.0"),
         ("methods.RAN.collisions", "3", "methods.RAN.collisions must be a number"),
         ("methods.CE.paper_row", None, "methods.CE.paper_row must be a string"),
-        ("artifacts.student", None, "artifacts.student must be an artifact identity"),
+        ("methods.IL.rule", KeyError, "methods.IL.rule is missing"),
+        ("methods.AT.policy", 3, "methods.AT.policy must be a string"),
+        ("artifacts.distill", None, "artifacts.distill must be an artifact identity"),
+        ("artifacts.finetune_ce", KeyError, "artifacts.finetune_ce is missing"),
+        ("artifacts.imitate.kind", 1, "artifacts.imitate.kind must be a string"),
+        ("artifacts.finetune_il.files", None, "artifacts.finetune_il.files must be an object"),
         ("env.num_agents", 0, "env is not a valid FMAConfig"),
     ],
 )
@@ -223,18 +300,22 @@ def test_a_nan_read_back_from_disk_is_refused(evaluated, tmp_path: Path) -> None
 
 
 def test_a_method_without_its_artifact_is_refused_or_skipped(artifacts: Artifacts) -> None:
-    only_student = Artifacts(artifacts.student)
-    with pytest.raises(ValueError, match="method IA needs the division artifact"):
+    only_student = Artifacts(artifacts.distill)
+    with pytest.raises(ConfigError, match="method IA needs the finetune_il artifact"):
         evaluate_methods(only_student, ["CE", "IA"], episodes=2)
+    without_pi_f = Artifacts(artifacts.distill, finetune_il=artifacts.finetune_il)
+    with pytest.raises(ConfigError, match="method IA needs the imitate artifact"):
+        evaluate_methods(without_pi_f, ["IA"], episodes=2)
     result = evaluate_methods(only_student, ["CE", "IA"], episodes=2, skip_missing=True)
     assert list(result.methods) == ["CE"]
-    assert "needs the division artifact" in result.skipped["IA"]
-    assert result.to_dict()["artifacts"]["division"] is None
-    with pytest.raises(ValueError, match="no method could be evaluated"):
+    assert "needs the finetune_il artifact" in result.skipped["IA"]
+    assert result.to_dict()["artifacts"]["imitate"] is None
+    validate_metrics(json.loads(json.dumps(result.to_dict())))
+    with pytest.raises(ConfigError, match="no method could be evaluated"):
         evaluate_methods(only_student, ["AT"], episodes=2, skip_missing=True)
-    with pytest.raises(ValueError, match="expected one of"):
+    with pytest.raises(ConfigError, match="expected one of"):
         evaluate_methods(only_student, ["XX"], episodes=2, skip_missing=True)
-    with pytest.raises(ValueError, match=">= 2 episodes"):
+    with pytest.raises(ConfigError, match=">= 2 episodes"):
         evaluate_methods(only_student, ["CE"], episodes=1)
 
 

@@ -7,8 +7,9 @@ import pytest
 from PIL import Image
 
 from iamappo.cli import main
+from iamappo.common.artifact import RECORD, write_artifact
 from iamappo.common.runlog import RunLog
-from iamappo.evaluation.plots import plot_curves, smooth, stage_of
+from iamappo.evaluation.plots import CURVES, plot_curves, smooth, stage_of
 
 
 def test_smooth_is_a_trailing_mean_over_finite_values() -> None:
@@ -35,9 +36,22 @@ def test_plot_draws_one_panel_per_column_and_names_missing_columns(tmp_path: Pat
 
 
 def test_stage_is_read_from_the_header(tmp_path: Path) -> None:
-    assert stage_of(write_run(tmp_path / "s", ("loss/distill", "holdout/mse"))) == "student"
-    assert stage_of(write_run(tmp_path / "i", ("loss/train", "agreement/heldout"))) == "imitation"
+    assert set(CURVES) == {"teacher", "distill", "imitate", "finetune"}
+    assert stage_of(write_run(tmp_path / "s", ("loss/distill", "holdout/mse"))) == "distill"
+    assert stage_of(write_run(tmp_path / "i", ("loss/train", "agreement/heldout"))) == "imitate"
     assert stage_of(write_run(tmp_path / "t", ("episode/R",))) == "teacher"
+
+
+@pytest.mark.parametrize("stage, expected", [("finetune", "finetune"), ("teacher", "teacher")])
+def test_a_mappo_runs_stage_is_read_from_its_record(
+    tmp_path: Path, stage: str, expected: str
+) -> None:
+    run = write_run(tmp_path / "run", ("episode/R", "episode/R_at"))
+    assert stage_of(run) == "teacher"  # still training: no record yet
+    write_artifact(run, stage=stage, kind="actor", files={}, config={}, upstream={})
+    assert stage_of(run) == expected
+    (run / RECORD).write_text("[]")  # not a record: read as still training
+    assert stage_of(run) == "teacher"
 
 
 def test_plot_command(tmp_path: Path, capsys) -> None:

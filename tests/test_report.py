@@ -1,11 +1,21 @@
-"""The report's claims, tables and figures on hand-built summaries."""
+"""The report's claims, tables and figures on hand-built summaries, and the report stage on a
+hand-built run."""
 
+import json
+import re
 from pathlib import Path
 
 import pytest
+import torch
 from PIL import Image
 
+from iamappo.common.artifact import WEIGHTS, read_artifact, state_bytes, write_artifact
+from iamappo.common.errors import CheckpointError
+from iamappo.common.networks import GaussianActor
 from iamappo.common.runlog import RunLog
+from iamappo.env.config import FMAConfig
+from iamappo.evaluation.evaluate import evaluate_methods, write
+from iamappo.evaluation.methods import Artifacts
 from iamappo.evaluation.report import (
     check_claims,
     claims_markdown,
@@ -14,7 +24,16 @@ from iamappo.evaluation.report import (
     plot_events,
     plot_returns,
     r_at_trend,
+    report_config,
+    write_report,
 )
+from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim
+from iamappo.mappo.trainer import EPISODE_COLUMNS
+from iamappo.stages.distill import DistillConfig
+from iamappo.stages.finetune import FinetuneConfig
+from iamappo.stages.imitate import ImitateConfig
+
+ENV = FMAConfig(episode_length=10)
 
 
 def summary(r: float, comm_kb: float, up_kb: float = 0.0) -> dict[str, float]:
@@ -106,3 +125,101 @@ def test_tables_and_figures(tmp_path: Path) -> None:
     for plot in (plot_returns, plot_events):
         out = plot(PAPERLIKE, tmp_path / f"{plot.__name__}.png")
         assert Image.open(out).size[0] > 300
+
+
+def log(run: Path, columns: tuple[str, ...], rows: list[dict[str, float]]) -> None:
+    table = RunLog(run, columns, tensorboard=False)
+    for step, row in enumerate(rows, start=1):
+        table.log(step, row)
+    table.close()
+
+
+def record(run: Path, stage: str, kind: str, module: torch.nn.Module, config, upstream) -> dict:
+    """``module`` as ``stage``'s artifact in ``run``; returns its identity."""
+    return write_artifact(
+        run,
+        stage=stage,
+        kind=kind,
+        files={WEIGHTS: state_bytes(module)},
+        config=config,
+        upstream=upstream,
+        env=ENV.to_dict(),
+        network=module.spec(),
+    ).identity()
+
+
+def make_run(root: Path) -> Path:
+    """A reproduce run's layout: untrained networks as the stages' artifacts, hand-written
+    ``metrics.csv`` logs (R_at rises under CE, falls under IL) and an evaluation of them."""
+    torch.manual_seed(0)
+    actor = GaussianActor(ENV.team_obs_dim, 2, (16,), init_log_std=-0.5)
+    pi_f = DivisionPolicy(
+        division_feature_dim(ENV.num_agents, ENV.num_formations), ENV.num_formations, (8,)
+    )
+    student = record(root / "distill", "distill", "actor", actor, DistillConfig().to_dict(), {})
+    imitated = record(
+        root / "imitate",
+        "imitate",
+        "division_policy",
+        pi_f,
+        ImitateConfig().to_dict(),
+        {"distill": student},
+    )
+    mappo = ("env_steps", *EPISODE_COLUMNS)
+    for rule, r_at in (("ce", (-9.0, -1.0)), ("il", (-1.0, -9.0))):
+        config = FinetuneConfig(rule=rule).replace(mappo={"hidden_sizes": (16,)})
+        upstream = {"distill": student} | ({"imitate": imitated} if rule == "il" else {})
+        run = root / f"finetune_{rule}"
+        record(run, "finetune", "actor", actor, config.to_dict(), upstream)
+        rows = [
+            {"env_steps": 40.0 * k, "episode/R_at": r_at[0] if k < 5 else r_at[1]}
+            for k in range(10)
+        ]
+        log(run, mappo, [{**row, "episode/R": -100.0} for row in rows])
+    for c in (8, 4):
+        log(root / f"teacher{c}", mappo, [dict.fromkeys(mappo, -1.0)] * 3)
+    log(root / "distill", ("loss/distill", "holdout/mse"), [{"loss/distill": 1.0}] * 3)
+    imitation = ("loss/train", "loss/heldout", "agreement/heldout")
+    log(root / "imitate", imitation, [{c: 0.5 for c in imitation}] * 3)
+    write(evaluate_methods(Artifacts.in_run(root), episodes=2, seed=5), root / "evaluate")
+    return root
+
+
+def test_write_report_writes_the_report_its_figures_and_gif_into_its_record(
+    tmp_path: Path,
+) -> None:
+    root = make_run(tmp_path / "run")
+    out = write_report(root, tmp_path / "report", report_config("smoke", 3))
+    got = read_artifact(out, stage="report", kind="report")  # every file's sha256 checked
+    figures = ["fig3_returns.png", "fig4a_events.png", "fig4b_r_at.png"]
+    figures += [f"curves_{name}.png" for name in ("teacher8", "teacher4", "distill", "imitate")]
+    assert sorted(got.files) == sorted(["report.md", *figures, "episode_IA.gif"])
+    assert got.config == {"preset": "smoke", "gif_seed": 3}
+    assert got.upstream == {"evaluate": read_artifact(root / "evaluate").identity()}
+    text = got.read("report.md").decode()
+    assert sorted(re.findall(r"!\[[^]]*\]\(([^)]+)\)", text)) == sorted(
+        [*figures, "episode_IA.gif"]
+    )
+    assert "preset `smoke`" in text and "(seed 3)" in text
+    assert "| CE | 0.72 | 0.01 | 0.73 | CE/RAN-MAPPO | 11.70 | 1.44 | 13.14 |" in text
+    assert "| R_at improves during fine-tuning under CE (Fig. 4b) | " in text
+    verdicts = dict(re.findall(r"^\| (R_at improves .*?) \| .* \| (.*) \|$", text, flags=re.M))
+    assert verdicts == {
+        "R_at improves during fine-tuning under CE (Fig. 4b)": "holds",
+        "R_at improves during fine-tuning under IL (Fig. 4b)": "**does not hold**",
+    }
+    for png in figures:
+        assert Image.open(out / png).size[0] > 300
+    with Image.open(out / "episode_IA.gif") as gif:
+        assert gif.n_frames == ENV.episode_length // 2 + 1
+
+
+def test_write_report_refuses_metrics_altered_after_the_evaluation(tmp_path: Path) -> None:
+    root = make_run(tmp_path / "run")
+    metrics = root / "evaluate" / "metrics.json"
+    doc = json.loads(metrics.read_text())
+    doc["methods"]["CE"]["R_per_episode"] = 0.0
+    metrics.write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match=r"metrics\.json is corrupt"):
+        write_report(root, tmp_path / "report", report_config("smoke", 3))
+    assert not (tmp_path / "report" / "artifact.json").exists()

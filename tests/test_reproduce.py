@@ -12,15 +12,15 @@ import torch
 from PIL import Image
 
 from iamappo.cli import main
-from iamappo.common.artifact import artifact_id
-from iamappo.common.checkpoint import CheckpointError
-from iamappo.evaluation.evaluate import evaluate_methods, validate_metrics
+from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact
+from iamappo.common.errors import CheckpointError
+from iamappo.evaluation.evaluate import evaluate_methods, read_metrics
 from iamappo.evaluation.methods import Artifacts
 from iamappo.evaluation.shipped import export_policies
-from iamappo.pipeline.reproduce import PRESETS, STAGE_FILE, Pipeline
+from iamappo.pipeline.presets import PRESETS, STAGES
+from iamappo.pipeline.reproduce import Pipeline
 
 SMOKE = PRESETS["smoke"]
-STAGES = ["teacher8", "teacher4", "student", "division", "at_ce", "at_il", "evaluation", "report"]
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -30,7 +30,7 @@ def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("reproduce") / "run"
     pipeline = Pipeline(root, SMOKE, progress=False)
     pipeline.run()
-    assert pipeline.ran == STAGES
+    assert pipeline.ran == list(STAGES)
     return root
 
 
@@ -51,30 +51,36 @@ def test_the_report_has_every_table_and_figure(smoke_run: Path) -> None:
         "fig4b_r_at.png",
         "curves_teacher8.png",
         "curves_teacher4.png",
-        "curves_student.png",
-        "curves_division.png",
+        "curves_distill.png",
+        "curves_imitate.png",
     ]
     for name in images:
         assert Image.open(report / name).size[0] > 300, name
         assert f"]({name})" in text, name
     gif = Image.open(report / "episode_IA.gif")
     assert gif.n_frames == SMOKE.env.episode_length // 2 + 1
-    doc = json.loads((smoke_run / "evaluation" / "metrics.json").read_text())
-    validate_metrics(doc)
+    doc = read_metrics(smoke_run / "evaluate")
     assert list(doc["methods"]) == ["RAN", "CE", "AT", "LF", "IL", "IA"]
     assert doc["episodes"] == SMOKE.episodes
 
 
-def test_every_stage_writes_its_artifact_and_record(smoke_run: Path) -> None:
+def test_every_stage_writes_one_record_named_for_its_stage(smoke_run: Path) -> None:
+    stage = {"teacher8": "teacher", "teacher4": "teacher", "finetune_ce": "finetune"}
+    stage |= {"finetune_il": "finetune"}
+    kinds = {"imitate": "division_policy", "evaluate": "metrics", "report": "report"}
     for name in STAGES:
-        record = json.loads((smoke_run / name / STAGE_FILE).read_text())
-        assert record["stage"] == name and len(record["key"]) == 64
-    for name in ("teacher8", "teacher4", "student", "at_ce", "at_il"):
-        assert artifact_id(smoke_run / name)["stage"] in ("teacher", "student", "finetune")
-    assert (smoke_run / "division" / "division.safetensors").exists()
+        record = read_artifact(smoke_run / name)
+        assert record.stage == stage.get(name, name), name
+        assert record.kind == kinds.get(name, "actor"), name
     # each stage records the identities of what it read
-    upstream = json.loads((smoke_run / "at_il" / STAGE_FILE).read_text())["upstream"]
-    assert sorted(upstream) == ["division", "student"]
+    upstream = read_artifact(smoke_run / "finetune_il").upstream
+    assert upstream == {u: read_artifact(smoke_run / u).identity() for u in ("distill", "imitate")}
+    assert sorted(read_artifact(smoke_run / "evaluate").upstream) == [
+        "distill",
+        "finetune_ce",
+        "finetune_il",
+        "imitate",
+    ]
 
 
 def test_a_second_run_reruns_nothing(smoke_run: Path, tmp_path: Path) -> None:
@@ -88,47 +94,60 @@ def test_a_changed_parameter_reruns_its_stage_and_what_depends_on_it(
     smoke_run: Path, tmp_path: Path
 ) -> None:
     root = copy(smoke_run, tmp_path)
-    changed = dataclasses.replace(SMOKE, imitation=dataclasses.replace(SMOKE.imitation, lr=2e-3))
+    changed = dataclasses.replace(SMOKE, imitate=SMOKE.imitate.replace(lr=2e-3))
     pipeline = Pipeline(root, changed, progress=False)
     pipeline.run()
-    assert pipeline.ran == ["division", "at_il", "evaluation", "report"]
-    changed = dataclasses.replace(SMOKE, distill=dataclasses.replace(SMOKE.distill, epochs=3))
+    assert pipeline.ran == ["imitate", "finetune_il", "evaluate", "report"]
+    changed = dataclasses.replace(SMOKE, distill=SMOKE.distill.replace(epochs=3))
     pipeline = Pipeline(root, changed, progress=False)
     pipeline.run()
-    assert pipeline.ran == ["student", "division", "at_ce", "at_il", "evaluation", "report"]
+    assert pipeline.ran == list(STAGES[2:])
+
+
+def test_a_stage_replaced_behind_the_cache_is_run_again(smoke_run: Path, tmp_path: Path) -> None:
+    root = copy(smoke_run, tmp_path)
+    weights = root / "teacher4" / WEIGHTS
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 0xFF  # the weights no longer match their record
+    weights.write_bytes(bytes(data))
+    pipeline = Pipeline(root, SMOKE, progress=False)
+    pipeline.run()
+    assert pipeline.ran[0] == "teacher4"
+    assert read_artifact(root / "teacher4").files == read_artifact(smoke_run / "teacher4").files
 
 
 def test_an_interrupted_stage_resumes_from_its_checkpoint(smoke_run: Path, tmp_path: Path) -> None:
     root = copy(smoke_run, tmp_path)
-    before = artifact_id(root / "at_ce")["weights_sha256"]
-    # killed after its last checkpoint, before the stage was recorded and the artifact written
-    (root / "at_ce" / STAGE_FILE).unlink()
-    (root / "at_ce" / "policy.safetensors").unlink()
+    before = read_artifact(root / "finetune_ce").identity()
+    # killed after its last checkpoint, before the artifact and its record were written
+    (root / "finetune_ce" / RECORD).unlink()
+    (root / "finetune_ce" / WEIGHTS).unlink()
     pipeline = Pipeline(root, SMOKE, progress=False)
     pipeline.run()
-    assert pipeline.ran == ["at_ce"]  # same weights, so the evaluation's key is unchanged
-    assert artifact_id(root / "at_ce")["weights_sha256"] == before
+    assert pipeline.ran == ["finetune_ce"]  # same weights: the evaluation's upstream is unchanged
+    assert read_artifact(root / "finetune_ce").identity() == before
 
 
 def test_a_stage_interrupted_under_another_configuration_starts_again(
     smoke_run: Path, tmp_path: Path
 ) -> None:
     root = copy(smoke_run, tmp_path)
-    (root / "teacher4" / STAGE_FILE).unlink()
+    (root / "teacher4" / RECORD).unlink()
     longer = dataclasses.replace(
-        SMOKE, teacher4=dataclasses.replace(SMOKE.teacher4, total_env_steps=2_400)
+        SMOKE, teacher4=SMOKE.teacher4.replace(mappo={"total_env_steps": 2_400})
     )
     pipeline = Pipeline(root, longer, progress=False)
     pipeline.run()
-    assert pipeline.ran == STAGES[1:]
+    assert pipeline.ran == list(STAGES[1:])
     rows = (root / "teacher4" / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 15  # 2,400 env-steps of 160 each, none left from the first run
 
 
 def test_seeds_reach_every_stage() -> None:
     seeded = SMOKE.with_seed(7)
-    assert {seeded.teacher8.seed, seeded.distill.seed, seeded.imitation.seed} == {7}
-    assert seeded.finetune.seed == 7
+    assert {seeded.teacher8.mappo.seed, seeded.teacher4.mappo.seed, seeded.distill.seed} == {7}
+    assert {seeded.imitate.seed, seeded.finetune_ce.mappo.seed} == {7}
+    assert seeded.finetune_il.mappo.seed == 7 and seeded.eval_seed == 12345 + 7
 
 
 def test_the_commands_on_a_run(smoke_run: Path, tmp_path: Path, capsys) -> None:
@@ -144,7 +163,7 @@ def test_the_commands_on_a_run(smoke_run: Path, tmp_path: Path, capsys) -> None:
     assert main(["render", "--run", str(root), "--method", "CE", "--out", str(gif)]) == 0
     assert Image.open(gif).n_frames == SMOKE.env.episode_length // 2 + 1
     assert main(["reproduce", "--preset", "fast", "--out", str(root)]) == 2
-    assert "preset='fast'" in capsys.readouterr().err
+    assert "invalid choice: 'fast'" in capsys.readouterr().err
 
 
 def test_exported_policies_evaluate_and_render_from_their_new_home(
@@ -152,20 +171,21 @@ def test_exported_policies_evaluate_and_render_from_their_new_home(
 ) -> None:
     shipped = export_policies(smoke_run, tmp_path / "policies")
     files = sorted(p.relative_to(shipped).as_posix() for p in shipped.rglob("*") if p.is_file())
-    assert "student/policy.safetensors" in files and "division/division.json" in files
-    assert not any("checkpoints" in f or f.endswith(".csv") for f in files)  # weights + JSON
+    assert "distill/weights.safetensors" in files and "imitate/artifact.json" in files
+    assert not any("checkpoints" in f or "tensorboard" in f for f in files)  # recorded files only
+    assert "distill/metrics.csv" not in files
     result = evaluate_methods(Artifacts.in_run(shipped), episodes=4, seed=3)
     again = evaluate_methods(Artifacts.in_run(smoke_run), episodes=4, seed=3)
     for name in result.methods:  # moved artifacts are the same policies
         assert torch.equal(result.methods[name].returns, again.methods[name].returns), name
-    with pytest.raises(CheckpointError, match="finish the run first"):
+    with pytest.raises(CheckpointError, match=r"nowhere.distill is not a directory"):
         export_policies(tmp_path / "nowhere", tmp_path / "x")
 
 
 def test_a_corrupt_checkpoint_is_reported_not_deleted(smoke_run: Path, tmp_path: Path) -> None:
     root = copy(smoke_run, tmp_path)
-    (root / "at_ce" / STAGE_FILE).unlink()
-    newest = sorted((root / "at_ce" / "checkpoints").iterdir())[-1]
+    (root / "finetune_ce" / RECORD).unlink()
+    newest = sorted((root / "finetune_ce" / "checkpoints").iterdir())[-1]
     weights = newest / "tensors.safetensors"
     data = bytearray(weights.read_bytes())
     data[len(data) // 2] ^= 0xFF  # one flipped byte in the tensor data

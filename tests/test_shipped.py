@@ -1,15 +1,15 @@
 """The policies shipped in the package load, evaluate and render with no training."""
 
-import json
 from pathlib import Path
 
 import pytest
 from PIL import Image
 
 from iamappo.cli import main
-from iamappo.common.checkpoint import CheckpointError
-from iamappo.evaluation.evaluate import evaluate_methods, validate_metrics
-from iamappo.evaluation.shipped import policies_dir, pretrained_artifacts
+from iamappo.common.artifact import read_artifact
+from iamappo.common.errors import CheckpointError
+from iamappo.evaluation.evaluate import evaluate_methods, read_metrics
+from iamappo.evaluation.shipped import STAGES, policies_dir, pretrained_artifacts
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -21,14 +21,23 @@ def test_every_method_runs_on_the_shipped_policies() -> None:
 
 
 def test_the_shipped_metrics_are_those_of_the_shipped_policies() -> None:
-    doc = json.loads((policies_dir() / "evaluation" / "metrics.json").read_text())
-    validate_metrics(doc)
-    identities = doc["artifacts"]
-    for stage in ("student", "at_ce", "at_il"):
-        shipped = json.loads((policies_dir() / stage / "policy.json").read_text())
-        assert identities[stage]["weights_sha256"] == shipped["weights_sha256"], stage
-    division = json.loads((policies_dir() / "division" / "division.json").read_text())
-    assert identities["division"]["weights_sha256"] == division["weights_sha256"]
+    doc = read_metrics(policies_dir() / "evaluate")
+    for stage in STAGES[:-1]:
+        assert doc["artifacts"][stage] == read_artifact(policies_dir() / stage).identity(), stage
+    assert read_artifact(policies_dir() / "evaluate").upstream == doc["artifacts"]
+
+
+def test_the_shipped_numbers_are_what_the_shipped_policies_score() -> None:
+    shipped = read_metrics(policies_dir() / "evaluate")
+    result = evaluate_methods(
+        pretrained_artifacts(),
+        names=["CE", "IA"],
+        episodes=shipped["episodes"],
+        seed=shipped["seed"],
+    ).to_dict()
+    for name in ("CE", "IA"):
+        for key in ("R_per_episode", "collisions", "comm_overall_kB"):
+            assert result["methods"][name][key] == shipped["methods"][name][key], (name, key)
 
 
 def test_evaluate_and_render_pretrained_from_the_command_line(tmp_path: Path, capsys) -> None:
@@ -45,5 +54,5 @@ def test_evaluate_and_render_pretrained_from_the_command_line(tmp_path: Path, ca
 
 def test_a_missing_shipped_file_is_named(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setattr("iamappo.evaluation.shipped.policies_dir", lambda: tmp_path)
-    with pytest.raises(CheckpointError, match=r"student/policy.safetensors.*ships no pretrained"):
+    with pytest.raises(CheckpointError, match=r"lacks the stages \['distill'.*ships no pretrained"):
         pretrained_artifacts()

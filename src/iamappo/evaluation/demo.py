@@ -11,7 +11,7 @@ from iamappo.env.config import FMAConfig
 from iamappo.env.draw import render_frame, save_gif
 from iamappo.env.fma import FMAEnv
 from iamappo.hierarchy import comm
-from iamappo.hierarchy.rollout import Episode, heuristic_policy, rollout
+from iamappo.hierarchy.rollout import Episode, heuristic_policy, rollout, summarise
 from iamappo.hierarchy.rules import central_rule
 
 
@@ -22,7 +22,7 @@ class DemoResult:
     gif: Path
     rewards_png: Path
     table_iii: str  # markdown: communication per episode beside the paper's Table III
-    summary: dict[str, float]  # mean per-episode return, terms and events over the B episodes
+    summary: dict[str, float]  # rollout.summarise of the B episodes
 
 
 def pick_episode(pattern: torch.Tensor, full: int) -> tuple[int, bool]:
@@ -80,13 +80,6 @@ def run_demo(
     )
 
 
-def summarise(episode: Episode) -> dict[str, float]:
-    """Mean over the B episodes of each per-episode return term and event count."""
-    values = torch.cat([episode.returns, episode.event_totals.float()], dim=-1).mean(0)
-    names = (*Episode.REWARD_NAMES, *Episode.EVENT_NAMES)
-    return {name: float(v) for name, v in zip(names, values, strict=True)}
-
-
 def communication_table(config: FMAConfig, episode: Episode) -> str:
     """Table III from the paper's formulas; the decentralised row uses this run's neighbour sets."""
     steps = episode.pattern.shape[0]
@@ -106,7 +99,6 @@ def plot_rewards(episode: Episode, index: int, full: int, path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    reward = episode.reward[:, index].numpy()
     split = (episode.pattern[:, index] != full).any(-1).numpy()
     fig = Figure(figsize=(8, 4.5), dpi=100)
     FigureCanvasAgg(fig)
@@ -114,12 +106,13 @@ def plot_rewards(episode: Episode, index: int, full: int, path: Path) -> None:
     for ax in (ax_r, ax_at):
         for t in split.nonzero()[0]:
             ax.axvspan(t, t + 1, color="#dddddd", lw=0)
-    for k, name in enumerate(Episode.REWARD_NAMES[:4]):
-        ax_r.plot(reward[:, k], label=name, lw=1.8 if name == "R" else 1.0)
+    for name in ("R", "R_f", "R_a", "R_e"):
+        values = episode.reward_of(name)[:, index].numpy()
+        ax_r.plot(values, label=name, lw=1.8 if name == "R" else 1.0)
     ax_r.set_ylabel("reward per step")
     ax_r.legend(loc="lower left", ncol=4, fontsize=8)
     ax_r.set_title(f"episode {index}: reward terms (grey: swarm split into F4 groups)")
-    ax_at.plot(reward[:, 4], color="#9467bd", label="R_at")
+    ax_at.plot(episode.reward_of("R_at")[:, index].numpy(), color="#9467bd", label="R_at")
     ax_at.set_ylabel("R_at")
     ax_at.set_xlabel("step t")
     fig.tight_layout()

@@ -2,12 +2,14 @@
 
 Every method runs the same E episodes (common random numbers): one batch of B = E envs built with
 ``FMAEnv(config, num_envs=E, seed=seed)`` and reset by ``rollout(..., seed=seed)``, so every
-method starts from the same E initial states. The env configuration is the student's (its
-``policy.json`` ``env``). Per method the per-episode returns, event counts and bits are kept
-(:class:`MethodResult`), and :meth:`MethodResult.metrics` reduces them to the fields of
-:data:`METRIC_FIELDS`. :func:`write` stores ``metrics.json`` (schema ``iamappo-metrics``,
-version 1, checked by :func:`validate_metrics`), ``metrics.csv`` and ``metrics.md``; the schema
-is documented in ``docs/evaluation.md``.
+method starts from the same E initial states. The env configuration is the student's (the
+``env`` of the distill stage's record). Per method the per-episode returns, event counts and
+bits are kept (:class:`MethodResult`), and :meth:`MethodResult.metrics` reduces them to the
+fields of :data:`METRIC_FIELDS`. :func:`write` stores ``metrics.json`` (schema ``iamappo-metrics``,
+version 2, checked by :func:`validate_metrics`), ``metrics.csv`` and ``metrics.md``, and the
+stage's ``artifact.json`` binding the evaluation's config (episodes, seed, methods) and the
+identities of the artifacts it ran to the sha256 of those files; the schema is documented in
+``docs/evaluation.md``.
 """
 
 from __future__ import annotations
@@ -24,24 +26,26 @@ from typing import Any
 
 import torch
 
-from iamappo.common.artifact import artifact_id, write_atomic
-from iamappo.common.checkpoint import CheckpointError
-from iamappo.common.config import is_int
+from iamappo.common.artifact import read_artifact, write_artifact
+from iamappo.common.config import is_int, is_number
+from iamappo.common.errors import CheckpointError, ConfigError
+from iamappo.common.stats import mean_ci95
 from iamappo.env.config import FMAConfig
+from iamappo.env.core import EVENTS, TERMS
 from iamappo.env.fma import FMAEnv
 from iamappo.evaluation.methods import METHODS, Artifacts, Method, build, method
 from iamappo.hierarchy import comm
 from iamappo.hierarchy.rollout import Episode, Policy, rollout
 from iamappo.hierarchy.rules import DivisionRule
-from iamappo.stages.distill import load_student
-from iamappo.stages.imitate import division_identity, load_division
+from iamappo.stages import distill
 
+STAGE = "evaluate"
 SCHEMA = "iamappo-metrics"
-SCHEMA_VERSION = 1
-Z_95 = 1.96  # two-sided 95 % normal quantile
-ARTIFACT_FIELDS = ("student", "division", "at_ce", "at_il")
+SCHEMA_VERSION = 2
+ARTIFACT_FIELDS = ("distill", "imitate", "finetune_ce", "finetune_il")
+FILES = ("metrics.json", "metrics.csv", "metrics.md")
 
-TEXT_FIELDS = ("paper_row", "division", "policy")
+TEXT_FIELDS = ("paper_row", "rule", "policy")
 """Per-method text fields: the paper's Table III row, the division rule and the pi_s used."""
 
 METRIC_FIELDS: dict[str, str] = {
@@ -72,31 +76,31 @@ class MethodResult:
     """One method on the E evaluation episodes."""
 
     method: Method
-    returns: torch.Tensor  # [E, 5] float64 per-episode sums of R, R_f, R_a, R_e, R_at
-    events: torch.Tensor  # [E, 4] float64 per-episode counts of Episode.EVENT_NAMES
+    returns: torch.Tensor  # [E, 5] float64 per-episode sums, named by Episode.REWARD_NAMES
+    events: torch.Tensor  # [E, 4] float64 per-episode counts, named by EVENTS
     communication: comm.Bits  # up, down: [E] float64 per-episode bits of the division rule
     steps: int  # T, steps per episode
     wall_time_s: float  # env construction and rollout
 
     def metrics(self) -> dict[str, float | str]:
         """The fields of :data:`TEXT_FIELDS` and :data:`METRIC_FIELDS` for this method."""
-        r = self.returns[:, 0]
+        r = self.returns[:, Episode.REWARD_NAMES.index("R")]
         r_step, r_step_ci = mean_ci95(r / self.steps)
         r_episode, r_episode_ci = mean_ci95(r)
         kb = self.communication.kilobytes()
         out: dict[str, float | str] = {
             "paper_row": self.method.paper_row,
-            "division": self.method.division,
+            "rule": self.method.rule,
             "policy": self.method.policy,
             "R_per_step": r_step,
             "R_per_step_ci95": r_step_ci,
             "R_per_episode": r_episode,
             "R_per_episode_ci95": r_episode_ci,
         }
-        means = self.returns.mean(0)
-        out |= {name: float(means[k]) for k, name in enumerate(Episode.REWARD_NAMES) if k > 0}
+        means = dict(zip(Episode.REWARD_NAMES, self.returns.mean(0).tolist(), strict=True))
+        out |= {name: means[name] for name in TERMS}
         events = self.events.mean(0)
-        out |= {name: float(events[k]) for k, name in enumerate(Episode.EVENT_NAMES)}
+        out |= {name: float(events[k]) for k, name in enumerate(EVENTS)}
         out["comm_up_kB"] = float(kb.up.mean())
         out["comm_down_kB"] = float(kb.down.mean())
         out["comm_overall_kB"] = float(kb.total.mean())
@@ -127,17 +131,6 @@ class EvaluationResult:
             "methods": {name: m.metrics() for name, m in self.methods.items()},
             "skipped": self.skipped,
         }
-
-
-def mean_ci95(values: torch.Tensor) -> tuple[float, float]:
-    """(mean, 95 % CI half-width 1.96 * std / sqrt(E)) of ``values [E]``, E >= 2.
-
-    ``std`` is the sample standard deviation (E - 1 in the denominator).
-    """
-    if values.numel() < 2:
-        raise ValueError(f"a confidence interval needs >= 2 values, got {values.numel()}")
-    x = values.to(torch.float64)
-    return float(x.mean()), float(Z_95 * x.std() / math.sqrt(x.numel()))
 
 
 def measure(
@@ -178,79 +171,82 @@ def evaluate_methods(
     """Each method of ``names`` on the same ``episodes`` seeded episodes (one batch per method).
 
     The env configuration is the student's. A method whose artifact is not given
-    (``Artifacts.division``, ``at_ce`` or ``at_il`` is None) raises the ValueError of
+    (``Artifacts.imitate``, ``finetune_ce`` or ``finetune_il`` is None) raises the ConfigError of
     :func:`iamappo.evaluation.methods.build`, or with ``skip_missing`` is left out and listed in
     ``EvaluationResult.skipped``. A corrupt or mismatched artifact always raises
-    CheckpointError. Raises ValueError for an unknown name, ``episodes < 2`` or nothing left
+    CheckpointError. Raises ConfigError for an unknown name, ``episodes < 2`` or nothing left
     to evaluate.
     """
     if episodes < 2:
-        raise ValueError(f"episodes={episodes}: a confidence interval needs >= 2 episodes")
+        raise ConfigError(f"episodes={episodes}: a confidence interval needs >= 2 episodes")
     chosen = list(dict.fromkeys(method(n).name for n in names))
     if not chosen:
-        raise ValueError(f"names is empty: give some of {list(METHODS)}")
-    _, meta = load_student(artifacts.student)
-    env_config = FMAConfig.from_dict(meta["env"])
+        raise ConfigError(f"names is empty: give some of {list(METHODS)}")
+    _, record = distill.load(artifacts.distill)
+    env_config = FMAConfig.from_dict(record.env)
     identities = artifact_identities(artifacts)
     results: dict[str, MethodResult] = {}
     skipped: dict[str, str] = {}
     for name in chosen:
         try:
             rule, policy = build(name, artifacts, device=device)
-        except CheckpointError:
-            raise
-        except ValueError as err:  # names are valid (checked above): an artifact is not given
+        except ConfigError as err:  # names are valid (checked above): an artifact is not given
             if not skip_missing:
                 raise
             skipped[name] = str(err)
             continue
         results[name] = measure(METHODS[name], env_config, rule, policy, episodes, seed, device)
     if not results:
-        raise ValueError(f"no method could be evaluated: {skipped}")
+        raise ConfigError(f"no method could be evaluated: {skipped}")
     return EvaluationResult(episodes, seed, env_config, identities, results, skipped)
 
 
 def artifact_identities(artifacts: Artifacts) -> dict[str, dict[str, Any] | None]:
-    """``{field: identity or None}`` of every artifact given; pi_f's is its division.json's
-    ``weights_sha256`` (checked against the weights), the others' :func:`artifact_id`."""
-    out: dict[str, dict[str, Any] | None] = {}
-    for field in ARTIFACT_FIELDS:
-        path = getattr(artifacts, field)
-        if path is None:
-            out[field] = None
-        elif field == "division":
-            _, meta = load_division(path)
-            out[field] = {**division_identity(meta), "path": str(Path(path).resolve())}
-        else:
-            out[field] = artifact_id(path)
-    return out
-
-
-def communication_table(result: EvaluationResult) -> str:
-    """Markdown: each method's mean per-episode communication (kB) beside the paper's Table III."""
-    rows = []
-    for name, m in result.methods.items():
-        bits = comm.Bits(
-            up=float(m.communication.up.mean()), down=float(m.communication.down.mean())
-        )
-        rows.append((f"{name}-MAPPO", m.method.paper_row, bits))
-    return comm.table_iii(rows)
+    """``{field: identity or None}`` of every artifact given (:meth:`Artifact.identity`, its
+    files' sha256 checked)."""
+    return {
+        field: None if path is None else read_artifact(path).identity()
+        for field, path in artifacts.given().items()
+    }
 
 
 # ---- files ----
 def write(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:
-    """Write ``metrics.json``, ``metrics.csv`` and ``metrics.md`` into ``out_dir``, each
-    atomically; return their paths by name. The document is validated before anything is
-    written."""
+    """Write ``metrics.json``, ``metrics.csv``, ``metrics.md`` and the stage's record into
+    ``out_dir``, each atomically; return the metrics files' paths by suffix. The document is
+    validated before anything is written."""
     doc = result.to_dict()
     validate_metrics(doc)
+    texts = (json.dumps(doc, indent=2) + "\n", metrics_csv(doc), metrics_markdown(doc))
+    write_artifact(
+        out_dir,
+        stage=STAGE,
+        kind="metrics",
+        files={name: text.encode() for name, text in zip(FILES, texts, strict=True)},
+        config=evaluation_config(result.episodes, result.seed, list(result.methods)),
+        upstream={k: v for k, v in result.artifacts.items() if v is not None},
+        env=result.env.to_dict(),
+        info={"skipped": result.skipped},
+    )
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"json": out / "metrics.json", "csv": out / "metrics.csv", "md": out / "metrics.md"}
-    write_atomic(paths["json"], (json.dumps(doc, indent=2) + "\n").encode())
-    write_atomic(paths["csv"], metrics_csv(doc).encode())
-    write_atomic(paths["md"], metrics_markdown(doc).encode())
-    return paths
+    return {name.rsplit(".", 1)[1]: out / name for name in FILES}
+
+
+def evaluation_config(episodes: int, seed: int, methods: Sequence[str]) -> dict[str, Any]:
+    """What an evaluation's record binds to its metrics: episodes, seed and methods."""
+    return {"episodes": episodes, "seed": seed, "methods": list(methods)}
+
+
+def read_metrics(evaluate_dir: str | Path) -> dict[str, Any]:
+    """The validated ``metrics.json`` of an evaluate stage directory (its sha256 checked against
+    the stage's record)."""
+    record = read_artifact(evaluate_dir, stage=STAGE, kind="metrics")
+    try:
+        doc = json.loads(record.read("metrics.json"))
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{record.path / 'metrics.json'} is not valid JSON ({err})") from err
+    validate_metrics(doc)
+    return doc
 
 
 def metrics_csv(doc: Mapping[str, Any]) -> str:
@@ -282,7 +278,7 @@ def metrics_markdown(doc: Mapping[str, Any]) -> str:
             f"{m['R_per_step']:.3f} ± {m['R_per_step_ci95']:.3f}",
             f"{m['R_per_episode']:.1f} ± {m['R_per_episode_ci95']:.1f}",
             *(f"{m[k]:.1f}" for k in ("R_f", "R_a", "R_e", "R_at")),
-            *(f"{m[k]:.2f}" for k in Episode.EVENT_NAMES),
+            *(f"{m[k]:.2f}" for k in EVENTS),
             *(f"{m[k]:.2f}" for k in ("comm_up_kB", "comm_down_kB", "comm_overall_kB")),
             f"{m['wall_time_s']:.1f}",
         ]
@@ -291,7 +287,7 @@ def metrics_markdown(doc: Mapping[str, Any]) -> str:
 
 
 def validate_metrics(doc: Any) -> None:
-    """Check a loaded ``metrics.json`` against schema ``iamappo-metrics`` version 1.
+    """Check a loaded ``metrics.json`` against schema ``iamappo-metrics`` version 2.
 
     Raises ValueError naming the offending key (e.g. ``methods.CE.R_per_episode_ci95``) if a
     required key is missing, a value has the wrong type, a number is not finite, a CI half-width,
@@ -331,11 +327,12 @@ def _validate_artifacts(artifacts: Any) -> None:
         key = f"artifacts.{field}"
         _expect(field in artifacts, key, "is missing")
         identity = artifacts[field]
-        if identity is None and field != "student":
+        if identity is None and field != "distill":
             continue
         _expect(isinstance(identity, dict), key, "must be an artifact identity object")
-        for part in ("stage", "weights_sha256"):
+        for part in ("stage", "kind"):
             _expect(isinstance(identity.get(part), str), f"{key}.{part}", "must be a string")
+        _expect(isinstance(identity.get("files"), dict), f"{key}.files", "must be an object")
 
 
 def _validate_method(name: str, row: Any) -> None:
@@ -348,7 +345,7 @@ def _validate_method(name: str, row: Any) -> None:
         where = f"{prefix}.{key}"
         _expect(key in row, where, "is missing")
         value = row[key]
-        _expect(_is_number(value), where, f"must be a number, got {value!r}")
+        _expect(is_number(value), where, f"must be a number, got {value!r}")
         _expect(math.isfinite(value), where, f"is {value}: must be finite")
         if key.endswith("_ci95") or key.startswith("comm_") or key in _NON_NEGATIVE:
             _expect(value >= 0, where, f"is {value}: must be >= 0")
@@ -357,7 +354,3 @@ def _validate_method(name: str, row: Any) -> None:
 def _expect(ok: bool, key: str, problem: str) -> None:
     if not ok:
         raise ValueError(f"metrics.json: {key} {problem}")
-
-
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)

@@ -1,7 +1,7 @@
-"""The six methods of the paper (SPEC, "The six methods") as named compositions.
+"""The six methods of the paper (its Table I) as named compositions.
 
 A method is a division rule (who picks each agent's pattern every step) and a low-level policy
-(pi_s, distilled or fine-tuned):
+pi_s, distilled (stage ``distill``) or fine-tuned (stage ``finetune`` under CE or under pi_f):
 
     RAN  random division         + distilled pi_s
     CE   central rule pi_f*      + distilled pi_s
@@ -16,13 +16,10 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from iamappo.common.artifact import artifact_id
-from iamappo.hierarchy.rollout import Policy
+from iamappo.common.errors import ConfigError
+from iamappo.hierarchy.rollout import Policy, actor_policy
 from iamappo.hierarchy.rules import DivisionRule, LearnedRule, make_rule
-from iamappo.stages.distill import load_student
-from iamappo.stages.finetune import load_finetuned
-from iamappo.stages.imitate import load_division
-from iamappo.stages.teacher import actor_policy
+from iamappo.stages import distill, finetune, imitate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,45 +27,50 @@ class Method:
     """A method's parts by name: its division rule and which pi_s it acts with."""
 
     name: str
-    division: str  # "ran", "ce", "lf" or "il"
-    policy: str  # "student", "at_ce" or "at_il"
+    rule: str  # the division rule: "ran", "ce", "lf" or "il" (pi_f)
+    policy: str  # the pi_s it acts with: the artifact "distill", "finetune_ce" or "finetune_il"
     paper_row: str  # its row in the paper's Table III
 
 
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("RAN", "ran", "student", "CE/RAN-MAPPO"),
-        Method("CE", "ce", "student", "CE/RAN-MAPPO"),
-        Method("AT", "ce", "at_ce", "AT-MAPPO"),
-        Method("LF", "lf", "student", "LF-MAPPO"),
-        Method("IL", "il", "student", "IL-MAPPO"),
-        Method("IA", "il", "at_il", "IA-MAPPO"),
+        Method("RAN", "ran", "distill", "CE/RAN-MAPPO"),
+        Method("CE", "ce", "distill", "CE/RAN-MAPPO"),
+        Method("AT", "ce", "finetune_ce", "AT-MAPPO"),
+        Method("LF", "lf", "distill", "LF-MAPPO"),
+        Method("IL", "il", "distill", "IL-MAPPO"),
+        Method("IA", "il", "finetune_il", "IA-MAPPO"),
     )
 }
 
 
 @dataclasses.dataclass(frozen=True)
 class Artifacts:
-    """Where each stage's artifact lives; a method needs only the ones it uses."""
+    """Where each stage's artifact lives, by stage directory name; a method needs only the ones
+    it uses."""
 
-    student: Path
-    division: Path | None = None
-    at_ce: Path | None = None
-    at_il: Path | None = None
+    distill: Path
+    imitate: Path | None = None
+    finetune_ce: Path | None = None
+    finetune_il: Path | None = None
 
     @classmethod
     def in_run(cls, root: str | Path) -> Artifacts:
         """The artifacts of a directory laid out as a reproduce run (one dir per stage)."""
         root = Path(root)
-        return cls(root / "student", root / "division", root / "at_ce", root / "at_il")
+        return cls(root / "distill", root / "imitate", root / "finetune_ce", root / "finetune_il")
+
+    def given(self) -> dict[str, Path | None]:
+        """Every field by name, None where not given."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
 def method(name: str) -> Method:
     """The method called ``name`` (case-insensitive; ``IA-MAPPO`` works too)."""
     key = name.upper().removesuffix("-MAPPO")
     if key not in METHODS:
-        raise ValueError(f"method {name!r}: expected one of {list(METHODS)}")
+        raise ConfigError(f"method {name!r}: expected one of {list(METHODS)}")
     return METHODS[key]
 
 
@@ -79,23 +81,24 @@ def build(name: str, artifacts: Artifacts, device: str = "cpu") -> tuple[Divisio
     Upstream links are checked: pi_f against the student, fine-tuned policies against both.
     """
     m = method(name)
-    needed = {"il": "division", "at_ce": "at_ce", "at_il": "at_il"}
-    for part in (m.division, m.policy):
-        field = needed.get(part)
-        if field is not None and getattr(artifacts, field) is None:
-            raise ValueError(f"method {m.name} needs the {field} artifact (Artifacts.{field})")
-    if m.division == "il":
-        pi_f, _ = load_division(
-            artifacts.division, expected_upstream=artifact_id(artifacts.student), device=device
-        )
+    needed = [m.policy] + (["imitate"] if m.rule == "il" else [])
+    for field in needed:
+        if getattr(artifacts, field) is None:
+            raise ConfigError(f"method {m.name} needs the {field} artifact (Artifacts.{field})")
+    if m.rule == "il":
+        pi_f, _ = imitate.load(artifacts.imitate, artifacts.distill, device=device)
         rule: DivisionRule = LearnedRule(pi_f)
     else:
-        rule = make_rule(m.division)
-    if m.policy == "student":
-        actor, _ = load_student(artifacts.student, device=device)
+        rule = make_rule(m.rule)
+    if m.policy == "distill":
+        actor, _ = distill.load(artifacts.distill, device=device)
     else:
-        tuned = artifacts.at_ce if m.policy == "at_ce" else artifacts.at_il
-        under = artifacts.division if m.policy == "at_il" else None
-        rule_name = "ce" if m.policy == "at_ce" else "il"
-        actor, _ = load_finetuned(tuned, artifacts.student, under, device, division=rule_name)
+        under = m.policy.removeprefix("finetune_")
+        actor, _ = finetune.load(
+            getattr(artifacts, m.policy),
+            artifacts.distill,
+            artifacts.imitate if under == "il" else None,
+            rule=under,
+            device=device,
+        )
     return rule, actor_policy(actor)

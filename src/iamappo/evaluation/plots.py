@@ -10,29 +10,30 @@ from pathlib import Path
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from iamappo.common.artifact import RECORD
 from iamappo.common.runlog import read_csv
 
 CURVES = {
     "teacher": ("episode/R", "episode/R_a", "episode/R_e", "episode/collisions"),
     "finetune": ("episode/R", "episode/R_at", "episode/collisions", "episode/switches"),
-    "student": ("loss/distill", "holdout/mse"),
-    "imitation": ("loss/train", "loss/heldout", "agreement/heldout"),
+    "distill": ("loss/distill", "holdout/mse"),
+    "imitate": ("loss/train", "loss/heldout", "agreement/heldout"),
 }
 """Columns drawn by default for each stage's ``metrics.csv``."""
 
 
 def stage_of(run_dir: str | Path) -> str:
     """Which :data:`CURVES` entry fits ``run_dir``: from its metrics.csv header, and for MAPPO
-    runs (teacher or fine-tuning, same columns) from the stage in its policy.json."""
+    runs (teacher or fine-tuning, same columns) from the stage in its record."""
     run = Path(run_dir)
     header = read_csv(run / "metrics.csv").keys()
     if "loss/distill" in header:
-        return "student"
+        return "distill"
     if "agreement/heldout" in header:
-        return "imitation"
+        return "imitate"
     try:
-        stage = json.loads((run / "policy.json").read_text()).get("stage")
-    except (OSError, ValueError):
+        stage = json.loads((run / RECORD).read_text()).get("stage")
+    except (OSError, ValueError, AttributeError):
         stage = None  # still training
     return "finetune" if stage == "finetune" else "teacher"
 

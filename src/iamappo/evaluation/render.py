@@ -11,7 +11,7 @@ from iamappo.env.fma import FMAEnv
 from iamappo.evaluation.demo import pick_episode
 from iamappo.evaluation.methods import Artifacts, build, method
 from iamappo.hierarchy.rollout import rollout
-from iamappo.stages.distill import load_student
+from iamappo.stages import distill
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,18 +39,18 @@ def render_method(
     """Run ``num_envs`` seeded episodes of method ``name`` and save one of them as a GIF.
 
     ``pick="split"`` draws the env whose swarm, after its first split, is re-united for the
-    most steps, else the first env that splits, else env 0 (:func:`iamappo.evaluation.demo.pick_episode`);
-    an int draws that env. Every ``frame_every``-th state from the initial one is a frame
-    (``T // frame_every + 1`` frames), played at 20 / ``frame_every`` frames per second, i.e.
-    twice real time at dt = 0.1 s. The env configuration is the student's.
+    most steps, else the first env that splits, else env 0 (:func:`~iamappo.evaluation.demo.
+    pick_episode`); an int draws that env. Every ``frame_every``-th state from the initial one
+    is a frame (``T // frame_every + 1`` frames), played at 20 / ``frame_every`` frames per
+    second, i.e. twice real time at dt = 0.1 s. The env configuration is the student's.
     """
     m = method(name)
     if frame_every < 1:
         raise ValueError(f"frame_every={frame_every}: must be >= 1")
     if pick != "split" and not (isinstance(pick, int) and 0 <= pick < num_envs):
         raise ValueError(f"pick={pick!r}: must be 'split' or an env index in [0, {num_envs})")
-    _, meta = load_student(artifacts.student)
-    config = FMAConfig.from_dict(meta["env"])
+    _, record = distill.load(artifacts.distill)
+    config = FMAConfig.from_dict(record.env)
     rule, policy = build(m.name, artifacts, device=device)
     env = FMAEnv(config, num_envs=num_envs, device=device, seed=seed)
     episode = rollout(env, policy, rule, seed=seed, record=True)

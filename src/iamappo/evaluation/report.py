@@ -1,8 +1,8 @@
-"""``report.md`` and its figures: the paper's Table III, Fig. 3, Fig. 4a/4b and claims, measured.
+"""The report stage: ``report.md`` with the paper's claims, Table III, Fig. 3, Fig. 4a/4b, measured.
 
-Inputs are the ``methods`` of an evaluation's ``metrics.json`` (:mod:`iamappo.evaluation.evaluate`: per
-method ``R_per_episode``, ``R_per_step`` and their CIs, the terms, the events and
-``comm_*_kB`` per episode) and the fine-tuning runs' ``metrics.csv``.
+Inputs are the ``methods`` of the evaluate stage's ``metrics.json``
+(:mod:`iamappo.evaluation.evaluate`: per method ``R_per_episode``, ``R_per_step`` and their CIs,
+the terms, the events and ``comm_*_kB`` per episode) and the stages' ``metrics.csv`` logs.
 """
 
 from __future__ import annotations
@@ -11,18 +11,24 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from iamappo.common.artifact import read_artifact, write_artifact
 from iamappo.common.runlog import read_csv
-from iamappo.evaluation.methods import METHODS
+from iamappo.env.core import EVENTS, TERMS
+from iamappo.evaluation.evaluate import read_metrics
+from iamappo.evaluation.methods import METHODS, Artifacts
+from iamappo.evaluation.plots import CURVES, plot_curves, stage_of
+from iamappo.evaluation.render import render_method
 from iamappo.hierarchy.comm import BITS_PER_KB, PAPER_TABLE_III, Bits, table_iii
 
+STAGE = "report"
 Summary = Mapping[str, float]
-EVENTS = ("collisions", "disconnections", "out_of_area", "switches")
 PAPER_SHARES = {"IL": (0.341, 0.440), "IA": (0.392, 0.506)}
-"""The paper's IL/IA communication as fractions of CE's and LF's (its section V-B). SPEC's
+"""The paper's IL/IA communication as fractions of CE's and LF's (its section IV-A). The claim
 "well under half" is checked strictly; the paper's own IA is 50.6 % of LF."""
 
 
@@ -47,7 +53,7 @@ def r_at_trend(metrics_csv: str | Path, fraction: float = 0.2) -> tuple[float, f
 def check_claims(
     methods: Mapping[str, Summary], r_at: Mapping[str, tuple[float, float]]
 ) -> list[Claim]:
-    """The paper's claims (SPEC, "What works means") on per-method summaries.
+    """The paper's claims (its section IV; docs/results.md lists them) on per-method summaries.
 
     ``r_at``: per fine-tuning run (``"CE"``, ``"IL"``), R_at at the start and end of training.
     R is a penalty (negative), so "within 10 %" compares the penalties: |R_IA| <= 1.1 |R_CE|.
@@ -151,7 +157,7 @@ def communication_markdown(methods: Mapping[str, Summary]) -> str:
 
 def methods_markdown(methods: Mapping[str, Summary]) -> str:
     """Per-method R (± 95 % CI), terms and events per episode."""
-    keys = ("R_f", "R_a", "R_e", "R_at", *EVENTS)
+    keys = (*TERMS, *EVENTS)
     head = "| method | R per episode | R per step | " + " | ".join(keys) + " |"
     lines = [head, "|---" * (3 + len(keys)) + "|"]
     for name, m in methods.items():
@@ -169,3 +175,110 @@ def claims_markdown(claims: Sequence[Claim]) -> str:
     lines = ["| claim | ours | verdict |", "|---|---|---|"]
     lines += [f"| {c.text} | {c.numbers} | {word[c.holds]} |" for c in claims]
     return "\n".join(lines)
+
+
+def report_config(preset: str, gif_seed: int) -> dict[str, Any]:
+    """What a report's record binds: the preset's name and the seed of its GIF's episodes."""
+    return {"preset": preset, "gif_seed": gif_seed}
+
+
+def write_report(
+    root: str | Path, out_dir: str | Path, config: Mapping[str, Any], device: str = "cpu"
+) -> Path:
+    """``report.md``, its PNGs and GIF, from the stages of a reproduce run under ``root``.
+
+    Reads ``root/evaluate`` (metrics, checked against its record), the ``metrics.csv`` of every
+    training stage, and renders an IA-MAPPO episode; writes everything into ``out_dir`` with the
+    stage's record last. ``config`` is :func:`report_config`'s.
+    """
+    root, out = Path(root), Path(out_dir)
+    doc = read_metrics(root / "evaluate")
+    out.mkdir(parents=True, exist_ok=True)
+    methods = doc["methods"]
+    r_at = {
+        "CE": r_at_trend(root / "finetune_ce" / "metrics.csv"),
+        "IL": r_at_trend(root / "finetune_il" / "metrics.csv"),
+    }
+    images = [
+        plot_returns(methods, out / "fig3_returns.png"),
+        plot_events(methods, out / "fig4a_events.png"),
+        plot_curves(
+            {"AT (under CE)": root / "finetune_ce", "IA (under IL)": root / "finetune_il"},
+            out / "fig4b_r_at.png",
+            ["episode/R_at", "episode/R"],
+        ),
+    ]
+    curves = []
+    for name in ("teacher8", "teacher4", "distill", "imitate"):
+        png = out / f"curves_{name}.png"
+        images.append(plot_curves({name: root / name}, png, CURVES[stage_of(root / name)]))
+        curves.append(f"![{name}]({png.name})")
+    seed = config["gif_seed"]
+    gif = render_method(Artifacts.in_run(root), "IA", out / "episode_IA.gif", seed, device=device)
+    shown = "splits and re-unites" if gif.reunited else "splits" if gif.split else "stays united"
+    text = REPORT.format(
+        preset=config["preset"],
+        episodes=doc["episodes"],
+        seed=doc["seed"],
+        claims=claims_markdown(check_claims(methods, r_at)),
+        table_iii=communication_markdown(methods),
+        methods=methods_markdown(methods),
+        curves="\n".join(curves),
+        gif=gif.gif.name,
+        shown=shown,
+        env_index=gif.env_index,
+        gif_seed=seed,
+    )
+    files = {p.name: p.read_bytes() for p in (*images, gif.gif)}
+    write_artifact(
+        out,
+        stage=STAGE,
+        kind="report",
+        files={"report.md": text.encode(), **files},
+        config=config,
+        upstream={"evaluate": read_artifact(root / "evaluate").identity()},
+    )
+    return out
+
+
+REPORT = """# IA-MAPPO reproduction — preset `{preset}`
+
+{episodes} evaluation episodes per method, the same seeded episodes for every method (seed
+{seed}), deterministic actions (each policy's mean). R(t) is a sum of penalties (≤ 0): higher is
+better.
+
+## The paper's claims
+
+{claims}
+
+## Average reward (Fig. 3)
+
+![Fig. 3](fig3_returns.png)
+
+{methods}
+
+## Events (Fig. 4a)
+
+![Fig. 4a](fig4a_events.png)
+
+## Communication per episode (Table III; 1 kB = 1000 B)
+
+{table_iii}
+
+## R_at during fine-tuning (Fig. 4b)
+
+![Fig. 4b](fig4b_r_at.png)
+
+Training episodes of the AT (under CE) and IA (under IL) runs, trailing mean over 10 iterations.
+
+## Learning curves of the other stages
+
+{curves}
+
+## An IA-MAPPO episode
+
+![IA-MAPPO episode]({gif})
+
+Episode {env_index} of 16 seeded episodes (seed {gif_seed}), the one whose swarm stays re-united
+longest after its first split; its swarm {shown}.
+"""

@@ -1,10 +1,10 @@
 """The policies shipped in the package: a ``reproduce --preset paper`` run's final artifacts.
 
-``src/iamappo/policies/`` holds, for the stages the six methods use (``student``, ``division``,
-``at_ce``, ``at_il``), each artifact's weights (safetensors) and JSON, each stage's
-``stage.json`` (its configuration and upstream identities), and the run's
-``evaluation/metrics.json``. :func:`pretrained_artifacts` points :mod:`iamappo.evaluation.methods` at them;
-:func:`export_policies` makes the directory from a run.
+``src/iamappo/policies/`` holds, for the stages the six methods use (``distill``, ``imitate``,
+``finetune_ce``, ``finetune_il``), each stage's ``artifact.json`` and ``weights.safetensors``,
+and the run's ``evaluate`` stage (``metrics.json`` with its record). :func:`pretrained_artifacts`
+points :mod:`iamappo.evaluation.methods` at them; :func:`export_policies` makes the directory
+from a run.
 """
 
 from __future__ import annotations
@@ -13,16 +13,12 @@ import shutil
 from importlib import resources
 from pathlib import Path
 
-from iamappo.common.checkpoint import CheckpointError
+from iamappo.common.artifact import RECORD, read_artifact
+from iamappo.common.errors import CheckpointError
 from iamappo.evaluation.methods import Artifacts
 
-STAGES = {
-    "student": ("policy.safetensors", "policy.json"),
-    "division": ("division.safetensors", "division.json"),
-    "at_ce": ("policy.safetensors", "policy.json"),
-    "at_il": ("policy.safetensors", "policy.json"),
-}
-"""Each shipped stage and its artifact files."""
+STAGES = ("distill", "imitate", "finetune_ce", "finetune_il", "evaluate")
+"""The shipped stage directories."""
 
 
 def policies_dir() -> Path:
@@ -33,35 +29,27 @@ def policies_dir() -> Path:
 def pretrained_artifacts() -> Artifacts:
     """The shipped policies, for ``methods.build`` / ``evaluate_methods`` / ``render_method``."""
     root = policies_dir()
-    missing = [
-        f"{stage}/{name}"
-        for stage, files in STAGES.items()
-        for name in files
-        if not (root / stage / name).exists()
-    ]
+    missing = [stage for stage in STAGES if not (root / stage / RECORD).exists()]
     if missing:
         raise CheckpointError(
-            f"{root} lacks {missing}: this installation ships no pretrained policies; "
+            f"{root} lacks the stages {missing}: this installation ships no pretrained policies; "
             "run `iamappo reproduce --preset paper` and use --run instead"
         )
     return Artifacts.in_run(root)
 
 
 def export_policies(run_dir: str | Path, dest: str | Path | None = None) -> Path:
-    """Copy a reproduce run's final artifacts (and their records) into ``dest``.
+    """Copy a reproduce run's final artifacts (each record and the files it lists) into ``dest``.
 
     ``dest`` defaults to the package's ``policies/`` (in a source checkout: what gets committed).
-    Only weights and JSON are copied, never checkpoints or logs.
+    Only recorded files are copied, never checkpoints or logs; every file is checked against its
+    record first.
     """
     run, out = Path(run_dir), Path(dest) if dest is not None else policies_dir()
-    for stage, files in STAGES.items():
+    for stage in STAGES:
+        record = read_artifact(run / stage)
         target = out / stage
         target.mkdir(parents=True, exist_ok=True)
-        for name in (*files, "stage.json"):
-            source = run / stage / name
-            if not source.exists():
-                raise CheckpointError(f"{source} is missing: finish the run first")
-            shutil.copyfile(source, target / name)
-    (out / "evaluation").mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(run / "evaluation" / "metrics.json", out / "evaluation" / "metrics.json")
+        for name in (*record.files, RECORD):
+            shutil.copyfile(run / stage / name, target / name)
     return out

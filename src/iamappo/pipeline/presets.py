@@ -1,0 +1,176 @@
+"""Presets: every stage's configuration for one reproduction, by name (smoke, quick, paper)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from iamappo.common.errors import ConfigError
+from iamappo.env.config import FMAConfig
+from iamappo.mappo.config import MAPPOConfig
+from iamappo.stages.distill import DistillConfig
+from iamappo.stages.finetune import FinetuneConfig
+from iamappo.stages.imitate import ImitateConfig
+from iamappo.stages.teacher import TeacherConfig
+
+EVAL_SEED = 12345
+"""Evaluation episodes use seed 12345 + the run's seed: never a training seed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """Every stage's configuration for one reproduction, each under its stage's run directory
+    name. ``seconds`` are rough per-stage wall times on 2 CPU cores, used only for the ETA."""
+
+    name: str
+    teacher8: TeacherConfig
+    teacher4: TeacherConfig
+    distill: DistillConfig
+    imitate: ImitateConfig
+    finetune_ce: FinetuneConfig
+    finetune_il: FinetuneConfig
+    episodes: int
+    seconds: dict[str, float]
+
+    @property
+    def env(self) -> FMAConfig:
+        """The task every stage is trained on (the teachers')."""
+        return self.teacher8.env
+
+    @property
+    def seed(self) -> int:
+        return self.teacher8.mappo.seed
+
+    @property
+    def eval_seed(self) -> int:
+        return EVAL_SEED + self.seed
+
+    def with_seed(self, seed: int) -> Preset:
+        """The preset with every stage seeded from ``seed`` (evaluation: ``EVAL_SEED + seed``)."""
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ConfigError(f"seed={seed!r}: must be an int >= 0")
+        return self._each(mappo={"seed": seed}, seed=seed)
+
+    def with_device(self, device: str) -> Preset:
+        """The preset with every stage on torch device ``device``."""
+        return self._each(mappo={"device": device}, device=device)
+
+    def _each(self, mappo: dict, **flat: object) -> Preset:
+        return dataclasses.replace(
+            self,
+            teacher8=self.teacher8.replace(mappo=mappo),
+            teacher4=self.teacher4.replace(mappo=mappo),
+            distill=self.distill.replace(**flat),
+            imitate=self.imitate.replace(**flat),
+            finetune_ce=self.finetune_ce.replace(mappo=mappo),
+            finetune_il=self.finetune_il.replace(mappo=mappo),
+        )
+
+    def eta_minutes(self) -> float:
+        """The preset's rough wall time in minutes on 2 CPU cores."""
+        return math.fsum(self.seconds.values()) / 60
+
+
+def _preset(
+    name: str,
+    env: FMAConfig,
+    teacher8: MAPPOConfig,
+    teacher4: MAPPOConfig,
+    distill: DistillConfig,
+    imitate: ImitateConfig,
+    finetune_mappo: dict,
+    episodes: int,
+    seconds: dict[str, float],
+) -> Preset:
+    tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
+    return Preset(
+        name=name,
+        teacher8=TeacherConfig(formation=8, env=env, mappo=teacher8),
+        teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4),
+        distill=distill,
+        imitate=imitate,
+        finetune_ce=FinetuneConfig(rule="ce", mappo=tuned),
+        finetune_il=FinetuneConfig(rule="il", mappo=tuned),
+        episodes=episodes,
+        seconds=seconds,
+    )
+
+
+def _seconds(*values: float) -> dict[str, float]:
+    return dict(zip(STAGES, values, strict=True))
+
+
+STAGES = (
+    "teacher8",
+    "teacher4",
+    "distill",
+    "imitate",
+    "finetune_ce",
+    "finetune_il",
+    "evaluate",
+    "report",
+)
+"""The pipeline's stage directories, in the order they run."""
+
+_SMOKE_TEACHER = MAPPOConfig(
+    total_env_steps=2_000, num_envs=16, rollout_steps=10, update_epochs=2, hidden_sizes=(16, 16)
+)
+
+PRESETS: dict[str, Preset] = {
+    "paper": _preset(
+        "paper",
+        env=FMAConfig(),
+        teacher8=MAPPOConfig(total_env_steps=3_000_000),
+        teacher4=MAPPOConfig(total_env_steps=1_000_000),
+        distill=DistillConfig(),
+        imitate=ImitateConfig(),
+        finetune_mappo={"total_env_steps": 500_000},
+        episodes=600,
+        seconds=_seconds(420, 120, 160, 30, 70, 70, 20, 15),
+    ),
+    "quick": _preset(
+        "quick",
+        env=FMAConfig(),
+        teacher8=MAPPOConfig(total_env_steps=1_000_000),
+        teacher4=MAPPOConfig(total_env_steps=500_000),
+        distill=DistillConfig(episodes_per_teacher=96, capacity=153_600, epochs=30),
+        imitate=ImitateConfig(episodes=128, epochs=20),
+        finetune_mappo={"total_env_steps": 200_000},
+        episodes=600,
+        seconds=_seconds(140, 60, 30, 15, 30, 30, 20, 15),
+    ),
+    "smoke": _preset(
+        "smoke",
+        env=FMAConfig(episode_length=20),
+        teacher8=_SMOKE_TEACHER,
+        teacher4=_SMOKE_TEACHER,
+        distill=DistillConfig(
+            episodes_per_teacher=4,
+            holdout_episodes=2,
+            num_envs=4,
+            capacity=640,
+            epochs=2,
+            batch_size=256,
+        ),
+        imitate=ImitateConfig(
+            episodes=8, heldout_episodes=4, epochs=2, batch_size=256, hidden_sizes=(16,)
+        ),
+        finetune_mappo={
+            "total_env_steps": 800,
+            "num_envs": 8,
+            "rollout_steps": 10,
+            "update_epochs": 2,
+        },
+        episodes=16,
+        seconds=_seconds(2, 2, 2, 1, 2, 2, 2, 8),
+    ),
+}
+"""``smoke`` checks the pipeline in seconds (numbers mean nothing); ``quick`` finishes in minutes
+and shows what its budget allows; ``paper`` is the budget our reported results use."""
+
+
+def preset(name: str) -> Preset:
+    """The preset called ``name``; ConfigError listing the valid names otherwise."""
+    if name not in PRESETS:
+        raise ConfigError(f"preset={name!r}: expected one of {sorted(PRESETS)}")
+    return PRESETS[name]
