@@ -1,3 +1,3 @@
 """IA-MAPPO: hierarchical multi-agent RL for formation, monitoring and pursuit avoidance."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

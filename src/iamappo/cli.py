@@ -1,139 +1,285 @@
-"""The ``iamappo`` command line: composes the package's stages, holds no logic of its own."""
+"""The ``iamappo`` command line: one command per stage, one config grammar, no logic of its own.
+
+Every command that takes a configuration builds it with
+:func:`iamappo.common.config.load_config`, in this order: the YAML file of ``--config``, then the
+flags given (``--formation``, ``--device``, ...), then the ``section.key=value`` overrides (a bare
+``key=value`` where exactly one field has that name), so a later source wins.
+"""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import yaml
+from iamappo import __version__
+from iamappo.common.config import load_config, parse_overrides
+from iamappo.common.errors import CheckpointError, ConfigError, TrainingError
 
-from iamappo.common.checkpoint import CheckpointError
-from iamappo.env.config import ConfigError, FMAConfig
-from iamappo.mappo.trainer import TrainingError
-from iamappo.stages.teacher import TeacherConfig
+REMOVED_IN = "0.3"
+"""The release that drops the deprecated spellings."""
 
+METHOD_NAMES = ("RAN", "CE", "AT", "LF", "IL", "IA")
+"""The six methods, in evaluation order (``iamappo.evaluation.methods.METHODS``; a test keeps
+them equal, so that ``--help`` needs no torch import)."""
+PRESET_NAMES = ("smoke", "quick", "paper")
+"""``iamappo.pipeline.presets.PRESETS``, fastest first."""
+FORMATIONS = (8, 4)
+"""The formation sizes of the default task (``FMAConfig.formations``)."""
+REWARDS = ("R", "R_f", "R_a", "R_e")
+"""What a teacher may maximise (``iamappo.mappo.trainer.REWARDS``)."""
+RULES = ("ce", "il")
+"""The frozen division rules of fine-tuning (``FinetuneConfig.rule``)."""
+RENDER_EPISODES = 16
+"""Seeded episodes ``render`` runs to pick the one it draws."""
 
-def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
-    """``["key=value", ...]`` -> dict, each value parsed as YAML (numbers, lists, ``.inf``)."""
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"override {pair!r}: expected key=value, e.g. episode_length=100")
-        out[key] = yaml.safe_load(value)
-    return out
+EXAMPLES = """\
+examples:
+  iamappo reproduce --preset quick
+  iamappo evaluate --pretrained
+  iamappo teacher --formation 4 --out runs/t4 mappo.total_env_steps=200000
+"""
 
+R_NOTE = (
+    "R per episode is a sum of penalties, so higher (closer to 0) is better; ± is the 95 % CI "
+    "over the episodes. Actions are deterministic (the policy mean)."
+)
+SUMMARY_NOTE = (
+    "R is a sum of penalties per episode, so higher (closer to 0) is better; R_ci95 is its 95 % "
+    "CI half-width. Learned policies act with their mean action."
+)
 
-def load_config(path: str | None, overrides: Sequence[str]) -> FMAConfig:
-    """FMAConfig from an optional YAML file, then ``key=value`` overrides."""
-    config = FMAConfig.from_yaml(path) if path else FMAConfig()
-    return config.replace(**parse_overrides(overrides)) if overrides else config
-
-
-def load_teacher_config(
-    path: str | None, formation: int, overrides: Sequence[str], reward: str = "R"
-) -> TeacherConfig:
-    """TeacherConfig from an optional YAML file, ``--formation``, then ``env.k=v``/``mappo.k=v``."""
-    data = yaml.safe_load(Path(path).read_text()) if path else {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping with optional keys env, mappo")
-    data = {**data, "formation": formation, "reward": reward}
-    for key, value in parse_overrides(overrides).items():
-        section, _, field = key.partition(".")
-        if section not in ("env", "mappo") or not field:
-            raise ConfigError(
-                f"override {key!r}: write env.FIELD=VALUE or mappo.FIELD=VALUE, "
-                "e.g. mappo.total_env_steps=200000"
-            )
-        data[section] = {**data.get(section, {}), field: value}
-    return TeacherConfig.from_dict(data)
+Handler = Callable[[argparse.Namespace], None]
 
 
-def load_stage_config(cls: Any, path: str | None, overrides: Sequence[str]) -> Any:
-    """A stage's config (``cls.from_dict``) from an optional YAML file, then ``key=value``
-    overrides; ``section.key=value`` sets a field of a nested section (e.g. ``mappo.*``)."""
-    data = yaml.safe_load(Path(path).read_text()) if path else {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping of {cls.__name__} fields")
-    for key, value in parse_overrides(overrides).items():
-        section, _, field = key.partition(".")
-        if field:
-            data[section] = {**data.get(section, {}), field: value}
-        else:
-            data[key] = value
-    return cls.from_dict(data)
+# ---- configuration ----
+def stage_config(cls: type, args: argparse.Namespace, flags: Mapping[str, Any]) -> Any:
+    """``cls`` from ``args.config`` (YAML), then the ``flags`` given (``{key: value}``, None for
+    a flag not given), then ``args.overrides`` (``section.key=value`` strings)."""
+    given = {key: value for key, value in flags.items() if value is not None}
+    return load_config(cls, args.config, {**given, **parse_overrides(args.overrides)})
 
 
-def _print_table(rows: dict[str, dict[str, float]], keys: Sequence[str]) -> None:
-    print("| | " + " | ".join(keys) + " |")
-    print("|---" * (len(keys) + 1) + "|")
+def env_config(args: argparse.Namespace) -> Any:
+    """The FMAConfig of ``demo`` and ``comm``: ``key=value`` or ``env.key=value`` overrides."""
+    from iamappo.env.config import FMAConfig
+
+    overrides = [pair.removeprefix("env.") for pair in args.overrides]
+    return load_config(FMAConfig, args.config, overrides)
+
+
+def _teacher_config(args: argparse.Namespace) -> Any:
+    from iamappo.stages.teacher import TeacherConfig
+
+    flags = {"formation": args.formation, "reward": args.reward, "mappo.device": args.device}
+    return stage_config(TeacherConfig, args, flags)
+
+
+def _distill_config(args: argparse.Namespace) -> Any:
+    from iamappo.stages.distill import DistillConfig
+
+    return stage_config(DistillConfig, args, {"device": args.device})
+
+
+def _imitate_config(args: argparse.Namespace) -> Any:
+    from iamappo.stages.imitate import ImitateConfig
+
+    return stage_config(ImitateConfig, args, {"device": args.device})
+
+
+def _finetune_config(args: argparse.Namespace) -> Any:
+    from iamappo.stages.finetune import FinetuneConfig
+
+    return stage_config(FinetuneConfig, args, {"rule": args.rule, "mappo.device": args.device})
+
+
+# ---- printing ----
+SUMMARY_KEYS = ("R", "R_ci95", "R_f", "R_a", "R_e", "collisions", "out_of_area", "formation_ok")
+"""Columns of the stage evaluations' tables (means per episode over the evaluated episodes)."""
+
+
+def summary_table(rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str]) -> str:
+    """Rows of per-episode summaries as a fixed-width table of the ``keys`` every row has."""
+    shown = {k: max(len(k), 8) for k in keys if all(k in row for row in rows.values())}
+    width = max(len(name) for name in rows)
+    lines = [" " * width + "".join(f"  {k:>{w}}" for k, w in shown.items())]
+    for name, row in rows.items():
+        cells = "".join(f"  {float(row[k]):>{w}.3f}" for k, w in shown.items())
+        lines.append(f"{name:<{width}}{cells}")
+    return "\n".join(lines)
+
+
+def methods_table(rows: Mapping[str, Mapping[str, Any]]) -> str:
+    """The evaluated methods (``MethodResult.metrics()`` by name) in 72 columns: R per episode
+    with its 95 % CI half-width, events per episode, and kB (1000 B) per episode."""
+    head = (
+        f"{'method':<6}  {'R/episode ± 95% CI':>20}  {'collisions':>10}  {'out-of-area':>11}  "
+        f"{'switches':>8}  {'kB/episode':>10}"
+    )
+    lines = [head]
     for name, m in rows.items():
-        print(f"| {name} | " + " | ".join(f"{m[k]:.3f}" for k in keys) + " |")
+        r = f"{m['R_per_episode']:.1f} ± {m['R_per_episode_ci95']:.1f}"
+        lines.append(
+            f"{name:<6}  {r:>20}  {m['collisions']:>10.2f}  {m['out_of_area']:>11.2f}  "
+            f"{m['switches']:>8.2f}  {m['comm_overall_kB']:>10.3f}"
+        )
+    return "\n".join(lines)
+
+
+# ---- commands ----
+def _teacher(args: argparse.Namespace) -> None:
+    from iamappo.stages import teacher
+
+    config = _teacher_config(args)
+    out = teacher.train(config, args.out, resume=args.resume)
+    print(f"teacher F{config.formation} written to {out}")
+    print(f"evaluate it: iamappo evaluate-teacher --run {out}")
+
+
+def _evaluate_teacher(args: argparse.Namespace) -> None:
+    from iamappo.stages import teacher
+
+    rows = teacher.evaluate(args.run, episodes=args.episodes, seed=args.seed, device=args.device)
+    print(f"{args.episodes} episodes (seed {args.seed}), means per episode:")
+    print(summary_table(rows, SUMMARY_KEYS))
+    print(SUMMARY_NOTE)
 
 
 def _distill(args: argparse.Namespace) -> None:
-    from iamappo.stages.distill import DistillConfig, train_student
+    from iamappo.stages import distill
 
-    config = load_stage_config(DistillConfig, args.config, args.overrides)
-    out = train_student(config, args.teachers, args.out, resume=args.resume)
-    print(f"student written to {out}")
+    config = _distill_config(args)
+    out = distill.train(config, args.teachers, args.out, resume=args.resume)
+    print(f"student pi_s written to {out}")
     if args.episodes:
-        _report_student(out, args.teachers, args.episodes, args.seed)
+        _report_distill(out, args.teachers, args.episodes, args.seed, config.device)
 
 
-def _report_student(student: str, teachers: Sequence[str], episodes: int, seed: int) -> None:
-    from iamappo.stages.distill import evaluate_student
+def _evaluate_distill(args: argparse.Namespace) -> None:
+    _report_distill(args.run, args.teachers, args.episodes, args.seed, args.device)
 
-    for c, r in evaluate_student(student, teachers, episodes=episodes, seed=seed).items():
+
+def _report_distill(
+    run: str | Path, teachers: Sequence[str], episodes: int, seed: int, device: str
+) -> None:
+    from iamappo.stages import distill
+
+    report = distill.evaluate(run, teachers, episodes=episodes, seed=seed, device=device)
+    for c, r in report.items():
         print(
             f"\nF{c}: action MSE to the teacher on held-out states {r['action_mse']:.5f}; "
             f"R student / R teacher = {r['penalty_ratio']:.3f} "
-            f"({'meets' if r['meets_bar'] else 'misses'} the bar <= 1/0.9)"
+            f"({'meets' if r['meets_bar'] else 'misses'} the bar <= 1/0.9); "
+            f"{episodes} episodes (seed {seed}), means per episode:"
         )
-        _print_table({"teacher": r["teacher"], "student": r["student"]}, EVAL_KEYS)
-
-
-def _evaluate_student(args: argparse.Namespace) -> None:
-    _report_student(args.run_dir, args.teachers, args.episodes, args.seed)
+        print(summary_table({"teacher": r["teacher"], "student": r["student"]}, SUMMARY_KEYS))
+    print(f"\n{SUMMARY_NOTE}")
 
 
 def _imitate(args: argparse.Namespace) -> None:
-    from iamappo.common.artifact import artifact_id
-    from iamappo.stages.distill import load_student
-    from iamappo.stages.imitate import (
-        ImitationConfig,
-        evaluate_division,
-        load_division,
-        train_imitation,
-    )
-    from iamappo.stages.teacher import actor_policy
+    from iamappo.stages import imitate
 
-    config = load_stage_config(ImitationConfig, args.config, args.overrides)
-    student, meta = load_student(args.student, device=config.device)
-    env = FMAConfig.from_dict(meta["env"])
-    policy = actor_policy(student)
-    upstream = artifact_id(args.student)
-    out = train_imitation(config, env, policy, args.out, upstream, resume=args.resume)
+    config = _imitate_config(args)
+    out = imitate.train(config, args.distill, args.out, resume=args.resume)
     print(f"division policy pi_f written to {out}")
     if args.episodes:
-        pi_f, _ = load_division(out, device=config.device)
-        report = evaluate_division(pi_f, env, policy, args.episodes, args.seed, config.device)
+        report = imitate.evaluate(
+            out, args.distill, episodes=args.episodes, seed=args.seed, device=config.device
+        )
         print(f"on {args.episodes} fresh CE-MAPPO episodes (seed {args.seed}):")
         for key, value in report.items():
             print(f"  {key:>22s} {value:.4f}")
 
 
 def _finetune(args: argparse.Namespace) -> None:
-    from iamappo.stages.finetune import FinetuneConfig, finetune
+    from iamappo.stages import finetune
 
-    config = load_stage_config(FinetuneConfig, args.config, args.overrides)
-    config = dataclasses.replace(config, division=args.division)
-    out = finetune(config, args.student, args.out, args.division_dir, resume=args.resume)
-    print(f"fine-tuned pi_s ({'AT' if args.division == 'ce' else 'IA'}-MAPPO) written to {out}")
+    config = _finetune_config(args)
+    out = finetune.train(config, args.distill, args.out, args.imitate, resume=args.resume)
+    name = "AT" if config.rule == "ce" else "IA"
+    print(f"pi_s fine-tuned under rule {config.rule} ({name}-MAPPO) written to {out}")
+
+
+def _reproduce(args: argparse.Namespace) -> None:
+    from iamappo.pipeline.presets import preset
+    from iamappo.pipeline.reproduce import reproduce
+
+    out = args.out or f"runs/{args.preset}" + (f"-seed{args.seed}" if args.seed else "")
+    eta = preset(args.preset).eta_minutes()
+    took = f"{eta:.0f} min" if eta >= 2 else f"{eta * 60:.0f} s"
+    print(f"preset {args.preset}: about {took} on 2 CPU cores, into {out}")
+    report = reproduce(out, args.preset, seed=args.seed, device=args.device)
+    text = (report / "report.md").read_text(encoding="utf-8")
+    _, found, rest = text.partition("## The paper's claims")
+    if found:
+        print(f"\n{rest.split('##', 1)[0].strip()}\n")
+    print(f"wrote {report / 'report.md'} (figures and GIF beside it)")
+
+
+def _artifacts(args: argparse.Namespace) -> Any:
+    from iamappo.evaluation.methods import Artifacts
+    from iamappo.evaluation.shipped import pretrained_artifacts
+
+    return pretrained_artifacts() if args.pretrained else Artifacts.in_run(args.run)
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    from iamappo.evaluation.evaluate import evaluate_methods, write
+
+    result = evaluate_methods(
+        _artifacts(args),
+        args.methods,
+        episodes=args.episodes,
+        seed=args.seed,
+        device=args.device,
+        skip_missing=True,
+    )
+    paths = write(result, args.out)
+    rows = {name: m.metrics() for name, m in result.methods.items()}
+    print(f"{args.episodes} episodes (seed {args.seed}), the same for every method:")
+    print(methods_table(rows))
+    print(R_NOTE)
+    for name, why in result.skipped.items():
+        print(f"skipped {name}: {why}")
+    where = Path(paths["json"]).parent
+    names = ", ".join(Path(p).name for p in paths.values())
+    print(f"wrote {names} to {where} (they hold every field: R terms, events, up/down kB, time)")
+
+
+def _render(args: argparse.Namespace) -> None:
+    from iamappo.evaluation.render import render_method
+
+    shown = render_method(
+        _artifacts(args),
+        args.method,
+        args.out,
+        seed=args.seed,
+        pick=args.env,
+        num_envs=RENDER_EPISODES,
+        device=args.device,
+    )
+    swarm = (
+        "splits and re-unites"
+        if shown.reunited
+        else "splits and does not re-unite"
+        if shown.split
+        else "stays united"
+    )
+    if args.env != "split":
+        why = f"as asked with --env; its swarm {swarm}"
+    elif shown.reunited:
+        why = f"chosen because its swarm {swarm}"
+    elif shown.split:
+        why = f"chosen because its swarm splits (none of the {RENDER_EPISODES} re-unites)"
+    else:
+        why = f"none of the {RENDER_EPISODES} swarms splits"
+    print(
+        f"wrote {shown.gif}: {shown.method}-MAPPO, episode {shown.env_index} of "
+        f"{RENDER_EPISODES} seeded episodes (seed {args.seed}), {why}; "
+        "pass --env N to draw another"
+    )
 
 
 def _plot(args: argparse.Namespace) -> None:
@@ -147,73 +293,10 @@ def _plot(args: argparse.Namespace) -> None:
     print(f"wrote {plot_curves(runs, args.out, columns, window=args.window)}")
 
 
-def _artifacts(args: argparse.Namespace) -> Any:
-    from iamappo.evaluation.methods import Artifacts
-    from iamappo.evaluation.shipped import pretrained_artifacts
-
-    if args.pretrained == bool(args.run):
-        raise ConfigError("give either --run DIR (a reproduce run) or --pretrained")
-    return pretrained_artifacts() if args.pretrained else Artifacts.in_run(args.run)
-
-
-def _reproduce(args: argparse.Namespace) -> None:
-    from iamappo.pipeline.reproduce import PRESETS, eta_minutes, reproduce
-
-    out = args.out or f"runs/{args.preset}" + (f"-seed{args.seed}" if args.seed else "")
-    if args.preset in PRESETS:
-        print(f"preset {args.preset}: about {eta_minutes(PRESETS[args.preset]):.0f} min on 2 cores")
-    report = reproduce(out, args.preset, seed=args.seed)
-    text = (report / "report.md").read_text()
-    claims = text.split("## The paper's claims", 1)[1].split("##", 1)[0].strip()
-    print(f"\n{claims}\n\nwrote {report / 'report.md'} (figures and GIF beside it)")
-
-
-def _evaluate(args: argparse.Namespace) -> None:
-    from iamappo.evaluation.evaluate import communication_table, evaluate_methods, write
-
-    result = evaluate_methods(
-        _artifacts(args), args.methods, episodes=args.episodes, seed=args.seed, skip_missing=True
-    )
-    paths = write(result, args.out)
-    print(paths["md"].read_text())
-    print(communication_table(result))
-    for name, why in result.skipped.items():
-        print(f"skipped {name}: {why}")
-    print(f"wrote {', '.join(str(p) for p in paths.values())}")
-
-
-def _render(args: argparse.Namespace) -> None:
-    from iamappo.evaluation.render import render_method
-
-    shown = render_method(_artifacts(args), args.method, args.out, seed=args.seed)
-    state = (
-        "splits and re-unites" if shown.reunited else "splits" if shown.split else "stays united"
-    )
-    print(f"wrote {shown.gif}: {shown.method}, env {shown.env_index}, its swarm {state}")
-
-
-EVAL_KEYS = ("R", "R_ci95", "R_f", "R_a", "R_e", "collisions", "out_of_area", "formation_ok")
-
-
-def _train_teacher(args: argparse.Namespace) -> None:
-    from iamappo.stages.teacher import train_teacher
-
-    config = load_teacher_config(args.config, args.formation, args.overrides, args.reward)
-    out = train_teacher(config, args.out, resume=args.resume)
-    print(f"teacher F{config.formation} written to {out}")
-
-
-def _evaluate_teacher(args: argparse.Namespace) -> None:
-    from iamappo.stages.teacher import evaluate_teacher
-
-    results = evaluate_teacher(args.run_dir, episodes=args.episodes, seed=args.seed)
-    _print_table(results, EVAL_KEYS)
-
-
 def _demo(args: argparse.Namespace) -> None:
     from iamappo.evaluation.demo import run_demo
 
-    config = load_config(args.config, args.overrides)
+    config = env_config(args)
     print(f"running {args.episodes} episodes of the scripted controller (central division rule)")
     result = run_demo(args.out, config, num_episodes=args.episodes, seed=args.seed)
     shown = "splits and re-unites" if result.split_and_reunite else "does not re-unite"
@@ -232,147 +315,466 @@ def _comm(args: argparse.Namespace) -> None:
     from iamappo.hierarchy.rollout import heuristic_policy, rollout
     from iamappo.hierarchy.rules import central_rule
 
-    config = load_config(args.config, args.overrides)
+    config = env_config(args)
     env = FMAEnv(config, num_envs=args.episodes, seed=args.seed)
     episode = rollout(env, heuristic_policy, central_rule, seed=args.seed)
     print(communication_table(config, episode))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="iamappo", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+# ---- the parser ----
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr (exit 2)."""
 
-    def with_config(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--config", help="YAML file of FMAConfig fields")
-        p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
-        p.add_argument(
-            "overrides", nargs="*", metavar="key=value", help="FMAConfig field overrides"
+    def error(self, message: str) -> None:  # type: ignore[override]
+        """Print ``PROG: error: MESSAGE (see 'PROG --help')`` and exit 2."""
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows each default (unless None, False, or already stated), keeps the epilog's lines, and
+    shows as required in the usage line the options that :func:`parse` requires."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default is None or action.default is False or "(default:" in text:
+            return text
+        return super()._get_help_string(action) or text
+
+    def _format_usage(self, usage: Any, actions: Any, groups: Any, prefix: Any) -> str:
+        needed = [a for a in actions if getattr(a, "needed", False)]
+        for action in needed:
+            action.required = True
+        try:
+            return super()._format_usage(usage, actions, groups, prefix)
+        finally:
+            for action in needed:
+                action.required = False
+
+
+def _method(text: str) -> str:
+    """argparse type of a method name: any case, ``IA-MAPPO`` too -> its canonical name."""
+    from iamappo.evaluation.methods import method
+
+    try:
+        return method(text).name
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(
+            f"unknown method {text!r}; valid methods (any case): {', '.join(METHOD_NAMES)}"
+        ) from err
+
+
+def _at_least(minimum: int) -> Callable[[str], int]:
+    """argparse type of an integer >= ``minimum``."""
+
+    def count(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= {minimum}")
+        return value
+
+    return count
+
+
+def _pick(text: str) -> str | int:
+    """argparse type of ``render --env``: ``split`` or an episode index."""
+    if text == "split":
+        return text
+    if text.isdigit() and int(text) < RENDER_EPISODES:
+        return int(text)
+    raise argparse.ArgumentTypeError(
+        f"{text!r}: expected 'split' or an episode index 0..{RENDER_EPISODES - 1}"
+    )
+
+
+def _run_dir(text: str) -> str:
+    """argparse type of a directory in a list that overrides may follow (``--teachers``)."""
+    if "=" in text:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} looks like an override: put overrides before --teachers or after "
+            "another option"
+        )
+    return text
+
+
+class _Commands:
+    """Adds commands (and their deprecated aliases) to the top-level parser."""
+
+    def __init__(self, parser: argparse.ArgumentParser) -> None:
+        self.sub = parser.add_subparsers(
+            dest="command", metavar="COMMAND", required=True, title="commands"
         )
 
-    demo = sub.add_parser(
-        "demo", help="scripted swarm under the central division rule: GIF + reward plot"
-    )
-    demo.add_argument("--out", default="runs/demo", help="output directory")
-    demo.add_argument("--episodes", type=int, default=16, help="episodes run in parallel")
-    with_config(demo)
-    demo.set_defaults(func=_demo)
+    def add(
+        self,
+        name: str,
+        help: str,
+        func: Handler,
+        arguments: Callable[[argparse.ArgumentParser], None],
+        alias: str | None = None,
+    ) -> None:
+        """Command ``name`` (listed in the help) and, hidden, its deprecated ``alias``; both take
+        the arguments that ``arguments`` adds."""
+        for used in (name, alias):
+            if used is None:
+                continue
+            shown = {"help": help} if used == name else {}
+            p = self.sub.add_parser(used, description=help, formatter_class=_Help, **shown)
+            p.set_defaults(func=func, parser=p, used=used, name=name, renamed=[], needs=[])
+            arguments(p)
 
-    teacher = sub.add_parser("train-teacher", help="stage 1: MAPPO teacher for one formation")
-    teacher.add_argument("--formation", type=int, required=True, help="formation size, e.g. 8 or 4")
-    teacher.add_argument("--out", required=True, help="run directory")
-    teacher.add_argument("--config", help="YAML with optional sections env: and mappo:")
-    teacher.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
-    teacher.add_argument(
+
+def _renamed(p: argparse.ArgumentParser, old: str, new: str, dest: str, **kwargs: Any) -> None:
+    """A hidden deprecated spelling ``old`` of option ``new`` (dest ``dest``); a positional
+    ``old`` (no leading ``-``) is an optional run directory meaning ``new RUN``."""
+    if old.startswith("-"):
+        p.add_argument(old, dest=f"old_{dest}", help=argparse.SUPPRESS, **kwargs)
+        spelled = (old, new)
+    else:
+        p.add_argument(f"old_{dest}", nargs="?", help=argparse.SUPPRESS, **kwargs)
+        spelled = (old, f"{new} {old}")
+    p.get_default("renamed").append((f"old_{dest}", dest, *spelled))
+
+
+def _needed(p: argparse.ArgumentParser, flag: str, **kwargs: Any) -> None:
+    """Option ``flag``, required by :func:`parse` rather than argparse (its old spelling may
+    give it instead)."""
+    action = p.add_argument(flag, **kwargs)
+    action.needed = True  # type: ignore[attr-defined]
+    p.get_default("needs").append((action.dest, flag))
+
+
+def _overrides(
+    p: argparse.ArgumentParser, what: str, example: str, metavar: str = "section.key=value"
+) -> None:
+    p.add_argument("--config", metavar="FILE", help=f"YAML file of {what} fields")
+    p.add_argument(
+        "overrides",
+        nargs="*",
+        metavar=metavar,
+        help=f"{what} overrides after --config and the flags, e.g. {example}; "
+        "a bare key=value where only one field has that name",
+    )
+
+
+def _device(
+    p: argparse.ArgumentParser, trains: bool = False, what: str = "the policies run on"
+) -> None:
+    if trains:
+        p.add_argument(
+            "--device",
+            help="torch device to train on, e.g. cuda (default: cpu, or the --config file's)",
+        )
+    else:
+        p.add_argument("--device", default="cpu", help=f"torch device {what}, e.g. cuda")
+
+
+def _evaluation(p: argparse.ArgumentParser, minimum: int, after: bool = False) -> None:
+    what = "evaluation episodes afterwards (0: none)" if after else "evaluation episodes"
+    p.add_argument("--episodes", type=_at_least(minimum), default=600, metavar="N", help=what)
+    p.add_argument("--seed", type=int, default=12345, help="seed of the evaluation episodes")
+
+
+def _stage(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, metavar="DIR", help="run directory of this stage")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
+
+
+def _teacher_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--formation", type=int, choices=FORMATIONS, required=True, help="formation size c"
+    )
+    _stage(p)
+    p.add_argument(
         "--reward",
-        default="R",
-        choices=["R", "R_f", "R_a", "R_e"],
-        help="the paper's R (default), or one term alone to check it is learnable by itself",
+        choices=REWARDS,
+        help="the paper's R, or one term alone to check it is learnable by itself "
+        "(default: R, or the --config file's)",
     )
-    teacher.add_argument(
-        "overrides", nargs="*", metavar="section.key=value", help="env.* or mappo.* overrides"
+    _device(p, trains=True)
+    _overrides(
+        p,
+        "TeacherConfig (sections env, mappo)",
+        "mappo.total_env_steps=200000 env.episode_length=100",
     )
-    teacher.set_defaults(func=_train_teacher)
 
-    evaluate = sub.add_parser("evaluate-teacher", help="teacher vs scripted vs random actions")
-    evaluate.add_argument("run_dir")
-    evaluate.add_argument("--episodes", type=int, default=600)
-    evaluate.add_argument("--seed", type=int, default=12345)
-    evaluate.set_defaults(func=_evaluate_teacher)
 
-    def stage(name: str, help: str, upstream: str) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help)
-        p.add_argument("--out", required=True, help="run directory of this stage")
-        p.add_argument("--config", help="YAML of the stage's config fields")
-        p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
-        p.add_argument("overrides", nargs="*", metavar="key=value", help=f"{upstream} overrides")
-        return p
+def _evaluate_teacher_args(p: argparse.ArgumentParser) -> None:
+    _needed(p, "--run", metavar="DIR", help="the teacher's run directory")
+    _renamed(p, "RUN", "--run", "run")
+    _evaluation(p, 1)
+    _device(p)
 
-    distill = stage(
-        "distill", "stage 2: distil the teachers into one student pi_s", "DistillConfig"
+
+def _distill_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--teachers",
+        nargs="+",
+        type=_run_dir,
+        required=True,
+        metavar="DIR",
+        help="the teachers' run directories, one per formation (e.g. runs/t8 runs/t4)",
     )
-    distill.add_argument("--teachers", nargs="+", required=True, help="teacher run directories")
-    distill.add_argument(
-        "--episodes", type=int, default=600, help="evaluation episodes afterwards (0: none)"
+    _stage(p)
+    _evaluation(p, 0, after=True)
+    _device(p, trains=True)
+    _overrides(p, "DistillConfig", "epochs=20")
+
+
+def _evaluate_distill_args(p: argparse.ArgumentParser) -> None:
+    _needed(p, "--run", metavar="DIR", help="the distill run directory")
+    _renamed(p, "RUN", "--run", "run")
+    p.add_argument(
+        "--teachers",
+        nargs="+",
+        type=_run_dir,
+        required=True,
+        metavar="DIR",
+        help="the teachers' run directories it was distilled from",
     )
-    distill.add_argument("--seed", type=int, default=12345, help="seed of the evaluation")
-    distill.set_defaults(func=_distill)
+    _evaluation(p, 1)
+    _device(p)
 
-    student = sub.add_parser("evaluate-student", help="student vs each teacher, same episodes")
-    student.add_argument("run_dir")
-    student.add_argument("--teachers", nargs="+", required=True, help="teacher run directories")
-    student.add_argument("--episodes", type=int, default=600)
-    student.add_argument("--seed", type=int, default=12345)
-    student.set_defaults(func=_evaluate_student)
 
-    imitate = stage("imitate", "stage 3: imitate the central rule with pi_f", "ImitationConfig")
-    imitate.add_argument("--student", required=True, help="the distillation run directory")
-    imitate.add_argument(
-        "--episodes", type=int, default=600, help="evaluation episodes afterwards (0: none)"
+def _imitate_args(p: argparse.ArgumentParser) -> None:
+    _needed(p, "--distill", metavar="DIR", help="the distill run directory (its pi_s acts)")
+    _renamed(p, "--student", "--distill", "distill")
+    _stage(p)
+    _evaluation(p, 0, after=True)
+    _device(p, trains=True)
+    _overrides(p, "ImitateConfig", "epochs=20")
+
+
+def _finetune_args(p: argparse.ArgumentParser) -> None:
+    _needed(
+        p,
+        "--rule",
+        choices=RULES,
+        help="the frozen division rule: ce, the central rule (AT-MAPPO), or il, the imitated "
+        "pi_f (IA-MAPPO)",
     )
-    imitate.add_argument("--seed", type=int, default=12345, help="seed of the evaluation")
-    imitate.set_defaults(func=_imitate)
+    _renamed(p, "--division", "--rule", "rule", choices=RULES)
+    _needed(p, "--distill", metavar="DIR", help="the distill run directory (pi_s to fine-tune)")
+    _renamed(p, "--student", "--distill", "distill")
+    p.add_argument(
+        "--imitate", metavar="DIR", help="the imitate run directory (pi_f; needed by --rule il)"
+    )
+    _renamed(p, "--division-dir", "--imitate", "imitate")
+    _stage(p)
+    _device(p, trains=True)
+    _overrides(p, "FinetuneConfig (reward, w_at, section mappo)", "mappo.total_env_steps=40000")
 
-    tune = stage(
+
+def _reproduce_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--preset",
+        default="quick",
+        choices=PRESET_NAMES,
+        help="smoke (seconds; checks the plumbing, its numbers mean nothing), quick (minutes) "
+        "or paper (the budgets of docs/results.md)",
+    )
+    p.add_argument(
+        "--out", metavar="DIR", help="run directory (default: runs/PRESET, or runs/PRESET-seedS)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of every stage")
+    _device(p, what="every stage trains and evaluates on")
+
+
+def _pretrained_or_run(p: argparse.ArgumentParser) -> None:
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument(
+        "--run", metavar="DIR", help="a reproduce run directory (one directory per stage)"
+    )
+    source.add_argument(
+        "--pretrained", action="store_true", help="the policies shipped in the package"
+    )
+
+
+def _evaluate_args(p: argparse.ArgumentParser) -> None:
+    _pretrained_or_run(p)
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        type=_method,
+        default=list(METHOD_NAMES),
+        metavar="METHOD",
+        help=f"methods, any case (default: all six, {' '.join(METHOD_NAMES)})",
+    )
+    _evaluation(p, 2)  # a 95 % CI needs two episodes
+    p.add_argument(
+        "--out",
+        default="runs/evaluate",
+        metavar="DIR",
+        help="directory for metrics.json/.csv/.md",
+    )
+    _device(p)
+
+
+def _render_args(p: argparse.ArgumentParser) -> None:
+    _pretrained_or_run(p)
+    p.add_argument(
+        "--method",
+        type=_method,
+        required=True,
+        help=f"the method to draw, any case: {', '.join(METHOD_NAMES)}",
+    )
+    p.add_argument("--out", required=True, metavar="FILE", help="GIF file")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
+    p.add_argument(
+        "--env",
+        type=_pick,
+        default="split",
+        metavar="split|INDEX",
+        help=f"which of the {RENDER_EPISODES} seeded episodes to draw: split (one whose swarm "
+        "splits and re-unites) or its index",
+    )
+    _device(p)
+
+
+def _plot_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dirs", nargs="+", help="run directories of one stage")
+    p.add_argument("--out", required=True, metavar="FILE", help="PNG file")
+    p.add_argument("--columns", nargs="+", help="metrics.csv columns (default: by stage)")
+    p.add_argument("--labels", nargs="+", help="legend label per run (default: dir names)")
+    p.add_argument("--window", type=_at_least(1), default=10, help="trailing-mean window (rows)")
+
+
+def _env_args(episodes: int, out: bool) -> Callable[[argparse.ArgumentParser], None]:
+    def arguments(p: argparse.ArgumentParser) -> None:
+        if out:
+            p.add_argument("--out", default="runs/demo", metavar="DIR", help="output directory")
+        p.add_argument(
+            "--episodes",
+            type=_at_least(1),
+            default=episodes,
+            metavar="N",
+            help="episodes run in parallel",
+        )
+        p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
+        _overrides(p, "FMAConfig", "episode_length=100 (or env.episode_length=100)", "key=value")
+
+    return arguments
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``iamappo`` parser: one sub-command per stage and tool, plus deprecated aliases."""
+    parser = _Parser(
+        prog="iamappo",
+        description=__doc__.split("\n\n", 1)[0].replace("``", "'"),
+        formatter_class=_Help,
+        epilog=EXAMPLES,
+    )
+    parser.add_argument("--version", action="version", version=f"iamappo {__version__}")
+    commands = _Commands(parser)
+    add = commands.add
+    add(
+        "reproduce",
+        "every stage, cached and resumable, then report.md",
+        _reproduce,
+        _reproduce_args,
+    )
+    add(
+        "teacher",
+        "stage 1: a MAPPO teacher for one formation",
+        _teacher,
+        _teacher_args,
+        alias="train-teacher",
+    )
+    add(
+        "evaluate-teacher",
+        "a teacher vs the scripted controller vs random actions",
+        _evaluate_teacher,
+        _evaluate_teacher_args,
+    )
+    add("distill", "stage 2: distil the teachers into one student pi_s", _distill, _distill_args)
+    add(
+        "evaluate-distill",
+        "the student vs each teacher on the same episodes",
+        _evaluate_distill,
+        _evaluate_distill_args,
+        alias="evaluate-student",
+    )
+    add("imitate", "stage 3: pi_f imitates the central division rule", _imitate, _imitate_args)
+    add(
         "finetune",
-        "stage 4: alternative training of pi_s under a frozen division rule (AT / IA)",
-        "FinetuneConfig (reward, w_at, mappo.*)",
+        "stage 4: fine-tune pi_s under a frozen division rule (AT- / IA-MAPPO)",
+        _finetune,
+        _finetune_args,
     )
-    tune.add_argument("--division", choices=["ce", "il"], required=True, help="frozen rule")
-    tune.add_argument("--student", required=True, help="the distillation run directory")
-    tune.add_argument("--division-dir", help="the imitation run directory (--division il)")
-    tune.set_defaults(func=_finetune)
-
-    repro = sub.add_parser("reproduce", help="every stage, cached and resumable, then report.md")
-    repro.add_argument("--preset", default="quick", help="quick (minutes), paper, or smoke")
-    repro.add_argument("--out", help="run directory (default runs/PRESET, runs/PRESET-seedS)")
-    repro.add_argument("--seed", type=int, default=0, help="seed of every stage")
-    repro.set_defaults(func=_reproduce)
-
-    methods = ["RAN", "CE", "AT", "LF", "IL", "IA"]
-    ev = sub.add_parser("evaluate", help="methods on the same seeded episodes: metrics + tables")
-    ev.add_argument("--run", help="a reproduce run directory (its stage dirs)")
-    ev.add_argument("--pretrained", action="store_true", help="the policies shipped in the package")
-    ev.add_argument("--methods", nargs="+", default=methods, help="default: all six")
-    ev.add_argument("--episodes", type=int, default=600)
-    ev.add_argument("--seed", type=int, default=12345)
-    ev.add_argument("--out", default="runs/evaluate", help="directory for metrics.json/.csv/.md")
-    ev.set_defaults(func=_evaluate)
-
-    render = sub.add_parser("render", help="one episode of a method as a GIF")
-    render.add_argument("--run", help="a reproduce run directory")
-    render.add_argument("--pretrained", action="store_true", help="the shipped policies")
-    render.add_argument("--method", required=True, choices=methods)
-    render.add_argument("--out", required=True, help="GIF file")
-    render.add_argument("--seed", type=int, default=0)
-    render.set_defaults(func=_render)
-
-    plot = sub.add_parser("plot", help="learning curves of run directories (metrics.csv) as PNG")
-    plot.add_argument("run_dirs", nargs="+", help="run directories of one stage")
-    plot.add_argument("--out", required=True, help="PNG file")
-    plot.add_argument("--columns", nargs="+", help="metrics.csv columns (default: by stage)")
-    plot.add_argument("--labels", nargs="+", help="legend label per run (default: dir names)")
-    plot.add_argument("--window", type=int, default=10, help="trailing-mean window (rows)")
-    plot.set_defaults(func=_plot)
-
-    comm = sub.add_parser("comm", help="communication per episode beside the paper's Table III")
-    comm.add_argument("--episodes", type=int, default=100, help="episodes run in parallel")
-    with_config(comm)
-    comm.set_defaults(func=_comm)
+    add(
+        "evaluate",
+        "methods on the same seeded episodes: a table and metrics.json/.csv/.md",
+        _evaluate,
+        _evaluate_args,
+    )
+    add("render", "one episode of a method as a GIF", _render, _render_args)
+    add("plot", "learning curves of run directories (metrics.csv) as PNG", _plot, _plot_args)
+    add(
+        "demo",
+        "the scripted swarm under the central division rule: GIF + reward plot",
+        _demo,
+        _env_args(16, out=True),
+    )
+    add(
+        "comm",
+        "communication per episode beside the paper's Table III",
+        _comm,
+        _env_args(100, out=False),
+    )
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def deprecated(old: str, new: str) -> None:
+    """One line on stderr: ``old`` still works until :data:`REMOVED_IN`; use ``new``."""
+    print(
+        f"iamappo: '{old}' is deprecated and will be removed in {REMOVED_IN}; use 'iamappo {new}'",
+        file=sys.stderr,
+    )
+
+
+def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """Parse the command line; warn about each deprecated spelling and apply it (usage errors
+    exit 2 with one line)."""
     args = build_parser().parse_args(argv)
+    if args.used != args.name:
+        deprecated(args.used, args.name)
+    for old_dest, dest, old, new in args.renamed:
+        value = getattr(args, old_dest)
+        if value is None:
+            continue
+        deprecated(f"{args.used} {old}", f"{args.name} {new}")
+        if getattr(args, dest) is not None:
+            args.parser.error(f"give {new.split()[0]} only, not also its old spelling {old}")
+        setattr(args, dest, value)
+    missing = [flag for dest, flag in args.needs if getattr(args, dest) is None]
+    if missing:
+        args.parser.error(f"the following arguments are required: {', '.join(missing)}")
+    return args
+
+
+def _fail(kind: str, err: Exception) -> None:
+    print(f"iamappo: {kind}: {' '.join(str(err).split())}", file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; returns the exit status (0: done or help shown; 2: a usage error, a bad
+    configuration or artifact; 1: training stopped), each error as one line on stderr."""
+    try:
+        args = parse(argv)
+    except SystemExit as stop:  # argparse exits after --help, --version and usage errors
+        return stop.code if isinstance(stop.code, int) else 0
     try:
         args.func(args)
     except ConfigError as err:
-        print(f"iamappo: configuration error: {err}", file=sys.stderr)
+        _fail("configuration error", err)
         return 2
     except CheckpointError as err:
-        print(f"iamappo: checkpoint error: {err}", file=sys.stderr)
+        _fail("checkpoint error", err)
         return 2
     except TrainingError as err:
-        print(f"iamappo: training stopped: {err}", file=sys.stderr)
+        _fail("training stopped", err)
         return 1
     return 0
 
