@@ -17,31 +17,33 @@ import torch
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.evaluation.methods import Artifacts
 from iamappo.evaluation.shipped import pretrained_artifacts
+from iamappo.hierarchy.rollout import actor_policy
 from iamappo.hierarchy.rules import (
     LearnedRule,
     aggregate_confidence,
     central_confidence,
     pattern_from_confidence,
 )
-from iamappo.stages.distill import load_student
-from iamappo.stages.imitate import load_division
-from iamappo.stages.teacher import actor_policy
+from iamappo.stages import distill, imitate
 
 EDGES = (0.0, 1.0, 2.0, 2.5, 2.7, 2.9, 3.1, 3.5, 5.0, float("inf"))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", help="a reproduce run directory")
-    parser.add_argument("--pretrained", action="store_true", help="the shipped policies")
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=777)
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--run", metavar="DIR", help="a reproduce run directory")
+    which.add_argument("--pretrained", action="store_true", help="the shipped policies")
+    parser.add_argument("--episodes", type=int, default=200, help="CE-MAPPO episodes (one batch)")
+    parser.add_argument("--seed", type=int, default=777, help="seed of the episodes")
     args = parser.parse_args()
     art = pretrained_artifacts() if args.pretrained else Artifacts.in_run(args.run)
-    student, meta = load_student(art.student)
-    pi_f, _ = load_division(art.division)
+    if art.imitate is None:
+        parser.error("the run has no imitate stage")
+    student, record = distill.load(art.distill)
+    pi_f, _ = imitate.load(art.imitate, art.distill)
     learned, policy = LearnedRule(pi_f), actor_policy(student)
-    env = FMAEnv(FMAConfig.from_dict(meta["env"]), num_envs=args.episodes, seed=args.seed)
+    env = FMAEnv(FMAConfig.from_dict(record.env or {}), num_envs=args.episodes, seed=args.seed)
     beta, agree = [], []
     with torch.no_grad():
         for _ in range(env.config.episode_length):

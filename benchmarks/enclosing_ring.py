@@ -13,9 +13,8 @@ import argparse
 import torch
 
 from iamappo.env import FMAConfig, FMAEnv
-from iamappo.hierarchy.rollout import Policy, rollout
+from iamappo.hierarchy.rollout import Policy, rollout, summarise
 from iamappo.hierarchy.rules import fixed_rule
-from iamappo.stages.teacher import summarise
 
 
 def ring_policy(radius: float) -> Policy:

@@ -20,7 +20,7 @@ import torch
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.hierarchy.rules import fixed_rule
 from iamappo.mappo import MAPPOConfig
-from iamappo.mappo.trainer import MAPPO, Task, collect
+from iamappo.mappo.trainer import MAPPO, Task, collect_rollout
 
 
 def main() -> None:
@@ -36,13 +36,13 @@ def main() -> None:
     learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, env_config.num_agents, config)
     task = Task(division=fixed_rule(8))
     for _ in range(3):  # warm-up
-        learner.update(collect(env, learner, task, config.rollout_steps)[0])
+        learner.update(collect_rollout(env, learner, task, config.rollout_steps)[0])
     best = None
     for _ in range(args.repeats):
         rollout_s = update_s = 0.0
         for _ in range(args.iterations):
             start = time.perf_counter()
-            rollout, _ = collect(env, learner, task, config.rollout_steps)
+            rollout, _ = collect_rollout(env, learner, task, config.rollout_steps)
             mid = time.perf_counter()
             learner.update(rollout)
             rollout_s += mid - start
