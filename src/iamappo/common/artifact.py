@@ -18,12 +18,19 @@ Every file is written beside its final name and moved there with ``os.replace``,
 last, so a crash leaves a record whose hashes do not match, which :func:`read_artifact` refuses:
 a torn artifact is never loaded. Reading uses ``json`` and ``safetensors`` only, so an artifact
 from an untrusted source can be refused but never runs code.
+
+Nor can it make the loader allocate more than it should: :meth:`Artifact.module` reads the
+safetensors header (8 bytes of little-endian length, then JSON with every tensor's dtype and
+shape) before the weights, caps every size at :data:`MAX_DIM`, :data:`MAX_LAYERS` and
+:data:`MAX_PARAMS`, and compares the shapes the recorded network implies (the network built on
+torch's ``meta`` device, which allocates nothing) with the header before it builds the network.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
@@ -42,6 +49,35 @@ FORMAT_VERSION = 1
 RECORD = "artifact.json"
 WEIGHTS = "weights.safetensors"
 KINDS = ("actor", "division_policy", "metrics", "report")
+
+MAX_DIM = 1 << 16
+"""The largest size of any tensor dimension in a weights file, and of any number in a recorded
+network spec (65,536). The package's networks are 64 units wide (16 in ``smoke``) on 34 to 47
+input features; 65,536 leaves room for far larger tasks, while a record that declares a
+10^6-wide layer (4 TB of float32 weights for a 10^6 x 10^6 matrix) is refused before anything
+is built."""
+MAX_LAYERS = 64
+"""The most entries in any list of a network spec (``hidden_sizes``): the package's networks
+have 2 or 3 hidden layers; the cap keeps building the spec's shapes on the meta device cheap."""
+MAX_PARAMS = 1 << 26
+"""The most numbers (67,108,864) in all tensors of one network: 256 MiB as float32, 512 MiB as
+float64; the default actor holds about 7,000."""
+MAX_HEADER_BYTES = 1 << 20
+"""The largest safetensors header read (1 MiB): about 100 bytes per tensor, so room for some
+10,000 tensors; the package's networks have fewer than 20."""
+SAFETENSORS_DTYPES = {
+    torch.float64: "F64",
+    torch.float32: "F32",
+    torch.float16: "F16",
+    torch.bfloat16: "BF16",
+    torch.int64: "I64",
+    torch.int32: "I32",
+    torch.int16: "I16",
+    torch.int8: "I8",
+    torch.uint8: "U8",
+    torch.bool: "BOOL",
+}
+"""safetensors' name of each dtype a state dict may hold."""
 
 _FIELDS: dict[str, type | tuple[type, ...]] = {
     "stage": str,
@@ -100,18 +136,102 @@ class Artifact:
                 f"{self.path / name} is not readable as safetensors ({err}): {_REDO}"
             ) from err
 
+    def header(self, name: str = WEIGHTS) -> dict[str, tuple[str, tuple[int, ...]]]:
+        """``{tensor name: (dtype, shape)}`` of listed safetensors file ``name``, from its header
+        alone (its first bytes; the data is not read, nor is the sha256 checked: :meth:`tensors`
+        does both).
+
+        Raises CheckpointError naming the file if the header is malformed, longer than
+        :data:`MAX_HEADER_BYTES`, or declares a dimension above :data:`MAX_DIM` or more than
+        :data:`MAX_PARAMS` numbers in all.
+        """
+        if name not in self.files:
+            raise CheckpointError(f"{self.path / RECORD} lists no file {name!r}: {_REDO}")
+        path = self.path / name
+        try:
+            with path.open("rb") as f:
+                length = int.from_bytes(f.read(8), "little")
+                size = path.stat().st_size
+                if length > min(MAX_HEADER_BYTES, size - 8):
+                    raise CheckpointError(
+                        f"{path} declares a safetensors header of {length} bytes (the file has "
+                        f"{size}, the limit is MAX_HEADER_BYTES={MAX_HEADER_BYTES}): {_REDO}"
+                    )
+                text = f.read(length)
+        except FileNotFoundError as err:
+            raise CheckpointError(
+                f"{path} is missing, so the artifact is incomplete: {_REDO}"
+            ) from err
+        try:
+            entries = json.loads(text)
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise CheckpointError(
+                f"{path}: its safetensors header is not valid JSON: {_REDO}"
+            ) from err
+        if not isinstance(entries, dict):
+            raise CheckpointError(f"{path}: its safetensors header is not an object: {_REDO}")
+        shapes: dict[str, tuple[str, tuple[int, ...]]] = {}
+        for key, entry in entries.items():
+            if key == "__metadata__":
+                continue
+            shape = entry.get("shape") if isinstance(entry, dict) else None
+            dtype = entry.get("dtype") if isinstance(entry, dict) else None
+            if not (
+                isinstance(dtype, str)
+                and isinstance(shape, list)
+                and all(_is_count(d) for d in shape)
+            ):
+                raise CheckpointError(
+                    f"{path}: tensor {key!r} has no valid dtype and shape in its header: {_REDO}"
+                )
+            if any(d > MAX_DIM for d in shape):
+                raise CheckpointError(
+                    f"{path}: tensor {key!r} of shape {shape} has a dimension above "
+                    f"MAX_DIM={MAX_DIM}; refused without reading it: {_REDO}"
+                )
+            shapes[key] = (dtype, tuple(shape))
+        total = sum(math.prod(shape) for _, shape in shapes.values())
+        if total > MAX_PARAMS:
+            raise CheckpointError(
+                f"{path} declares {total} numbers, above MAX_PARAMS={MAX_PARAMS}; refused "
+                f"without reading it: {_REDO}"
+            )
+        return shapes
+
     def module(self, cls: type[M], device: str = "cpu") -> M:
         """The network the record describes, ``cls.from_spec(network, weights)`` on ``device``.
 
-        Raises CheckpointError naming the record if the network spec is malformed or the
-        weights do not fit it (``cls.from_spec`` raises ValueError for both).
+        Nothing is built until the record is shown to describe its weights: the spec's numbers
+        and lists are capped (:data:`MAX_DIM`, :data:`MAX_LAYERS`), the weights' header is read
+        (:meth:`header`), the network is built on the ``meta`` device (which allocates nothing)
+        and its state dict's names, dtypes and shapes are compared with the header's. Raises
+        CheckpointError naming the record if the spec is malformed (``cls.from_spec`` raises
+        ValueError), too large, or does not fit the weights.
         """
+        record, fix = self.path / RECORD, f"run the {self.stage} stage again"
+        spec = self.network or {}
+        too_large = _too_large(spec, "network")
+        if too_large:
+            raise CheckpointError(f"{record}: {too_large}; refused without building it; {fix}")
+        header = self.header(WEIGHTS)
         try:
-            net = cls.from_spec(self.network or {}, self.tensors())
+            with torch.device("meta"):
+                shapes = cls.from_spec(spec).state_dict()
         except ValueError as err:
+            raise CheckpointError(f"{record}: {err}; {fix}") from err
+        implied = {
+            k: (SAFETENSORS_DTYPES.get(v.dtype, str(v.dtype)), tuple(v.shape))
+            for k, v in shapes.items()
+        }
+        if implied != header:
             raise CheckpointError(
-                f"{self.path / RECORD}: {err}; run the {self.stage} stage again"
-            ) from err
+                f"{record}: the weights do not fit the network {dict(spec)} "
+                f"({_differences(implied, header)}); refused before building it; {fix}"
+            )
+        try:
+            net = cls.from_spec(spec, self.tensors())
+        except ValueError as err:
+            raise CheckpointError(f"{record}: {err}; {fix}") from err
         return net.to(device)
 
 
@@ -125,6 +245,55 @@ class Buildable(Protocol):
 
 
 M = TypeVar("M", bound=Buildable)
+
+
+def _is_count(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+
+def _too_large(value: Any, where: str) -> str | None:
+    """Why a network spec (JSON) is too large to build even on the meta device, or None: a
+    number above :data:`MAX_DIM` or a list longer than :data:`MAX_LAYERS`, anywhere in it."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int) and value > MAX_DIM:
+        return f"{where}={value} is above MAX_DIM={MAX_DIM}"
+    if isinstance(value, list):
+        if len(value) > MAX_LAYERS:
+            return f"{where} has {len(value)} entries, above MAX_LAYERS={MAX_LAYERS}"
+        items: Any = enumerate(value)
+    elif isinstance(value, dict):
+        items = value.items()
+    else:
+        return None
+    for key, item in items:
+        found = _too_large(item, f"{where}.{key}" if isinstance(key, str) else f"{where}[{key}]")
+        if found:
+            return found
+    return None
+
+
+def _differences(
+    implied: Mapping[str, tuple[str, tuple[int, ...]]],
+    found: Mapping[str, tuple[str, tuple[int, ...]]],
+    shown: int = 4,
+) -> str:
+    """The first ``shown`` tensors where the spec's network and the weights' header differ."""
+
+    def text(entry: tuple[str, tuple[int, ...]]) -> str:
+        return f"{entry[0]} {list(entry[1])}"
+
+    lines = []
+    for key in sorted({*implied, *found}):
+        if key not in found:
+            lines.append(f"{key}: {text(implied[key])} expected, not in the weights")
+        elif key not in implied:
+            lines.append(f"{key}: {text(found[key])} in the weights, not in the network")
+        elif implied[key] != found[key]:
+            lines.append(f"{key}: {text(found[key])}, expected {text(implied[key])}")
+    more = f"; and {len(lines) - shown} more" if len(lines) > shown else ""
+    return "; ".join(lines[:shown]) + more
+
 
 _REDO = "run the stage again (or resume its run to rewrite the artifact)"
 
@@ -206,15 +375,38 @@ def read_artifact(
             f"{run} holds a {document['stage']!r} artifact, not one of stage {what}: pass the "
             f"directory of the {what} stage"
         )
+    if document["kind"] not in KINDS:
+        raise CheckpointError(f"{path}: kind {document['kind']!r} is not one of {KINDS}; {_REDO}")
     if kind is not None and document["kind"] != kind:
         raise CheckpointError(f"{path}: kind {document['kind']!r}, expected {kind!r}; {_REDO}")
     files = document["files"]
-    if not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+    if not _is_file_map(files):
         raise CheckpointError(f"{path}: 'files' must map file names to sha256 strings; {_REDO}")
+    for name, identity in document["upstream"].items():
+        if not _is_identity(identity):
+            raise CheckpointError(
+                f"{path}: upstream {name!r} is not an artifact identity (an object of 'stage', "
+                f"'kind' and 'files', as Artifact.identity() writes it); {_REDO}"
+            )
     artifact = _record(run, document)
     for name in files:
         artifact.read(name)
     return artifact
+
+
+def _is_file_map(files: Any) -> bool:
+    return isinstance(files, dict) and all(
+        isinstance(k, str) and isinstance(v, str) for k, v in files.items()
+    )
+
+
+def _is_identity(identity: Any) -> bool:
+    return (
+        isinstance(identity, dict)
+        and isinstance(identity.get("stage"), str)
+        and isinstance(identity.get("kind"), str)
+        and _is_file_map(identity.get("files"))
+    )
 
 
 def _record(path: Path, document: Mapping[str, Any]) -> Artifact:

@@ -236,9 +236,11 @@ def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
                 f"override {pair!r}: expected section.key=value, e.g. mappo.total_env_steps=200000"
             )
         try:
-            out[key] = yaml.safe_load(text)
+            value = yaml.safe_load(text)
         except yaml.YAMLError as err:
             raise ConfigError(f"override {pair!r}: the value is not valid YAML ({err})") from err
+        # YAML 1.1 reads 3e-4 (no dot) as a string; YAML 1.2 and every user read a number
+        out[key] = float(value) if isinstance(value, str) and _FLOAT.fullmatch(value) else value
     return out
 
 

@@ -18,3 +18,8 @@ class ConfigMismatchError(CheckpointError):
 
 class TrainingError(RuntimeError):
     """Training cannot go on (e.g. a non-finite loss); the last good checkpoint is kept."""
+
+
+class LockError(RuntimeError):
+    """Another process holds the lock of a directory this one would write (a second writer is
+    refused at once); the message names the directory and the holder's PID."""

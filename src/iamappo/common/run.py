@@ -14,11 +14,17 @@ A stage builds its learner, then::
 upstream identities, digests of collected data); resuming compares it with the checkpoint's
 and refuses, with a :class:`~iamappo.common.errors.ConfigMismatchError` listing every
 difference, when they differ. A directory that already holds a run or a finished artifact is
-refused unless ``resume``.
+refused unless ``resume``; a finished artifact without a checkpoint is refused even then (a
+resume would start from scratch and replace it).
+
+A run takes the directory's lock (:mod:`iamappo.common.lock`) before it looks at what is there,
+and keeps it until the process exits, so the stage can still write its artifact after the run;
+another process that wants to write the directory meanwhile is refused with a LockError.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -36,6 +42,7 @@ from iamappo.common.checkpoint import (
     save_checkpoint,
 )
 from iamappo.common.errors import TrainingError
+from iamappo.common.lock import hold
 from iamappo.common.runlog import RunLog
 
 log = logging.getLogger(__name__)
@@ -81,15 +88,26 @@ class Run:
 
     @staticmethod
     def check_start(out_dir: str | Path, resume: bool) -> Path | None:
-        """Refuse a directory that holds a run or a finished artifact unless ``resume``; return
-        its newest checkpoint. Stages call it before collecting data, so a refusal costs
-        nothing."""
-        checkpoint = latest_checkpoint(out_dir)
-        if not resume and (checkpoint is not None or (Path(out_dir) / RECORD).exists()):
+        """Take the lock of ``out_dir`` (LockError if another process holds it), refuse a
+        directory that holds a run or a finished artifact unless ``resume``, and a finished
+        artifact without a checkpoint even then; return its newest checkpoint. Stages call it
+        before collecting data, so a refusal costs nothing."""
+        out = Path(out_dir)
+        hold(out)
+        checkpoint = latest_checkpoint(out)
+        finished = (out / RECORD).exists()
+        if not resume and (checkpoint is not None or finished):
             raise TrainingError(
                 f"{out_dir} already holds a run: pass --resume (resume=True) to continue it, "
                 "or choose a new directory"
             )
+        if finished and checkpoint is None:
+            raise TrainingError(
+                f"{out_dir} holds a finished {_stage_of(out)} ({RECORD}) and no checkpoint to "
+                "resume from: resuming would start again and replace it; delete it or choose "
+                "another directory"
+            )
+        remove_leftovers(out)
         return checkpoint
 
     @property
@@ -121,6 +139,7 @@ class Run:
         if postfix:
             self.bar.set_postfix(postfix)
         if self.step % self.every == 0 or self.step == self.total:
+            self.runlog.sync()  # every row up to the checkpoint is on disk before it
             meta = {"run": self.meta, "metrics": dict(metrics)}
             self.last_saved = save_checkpoint(self.out, self.step, state(), meta, keep=self.keep)
 
@@ -136,6 +155,24 @@ class Run:
             raise TrainingError(
                 f"{err}; last good checkpoint: {self.last_saved or 'none'}"
             ) from err
+
+
+def _stage_of(out: Path) -> str:
+    """The stage a record names (for messages; 'stage' if it names none)."""
+    try:
+        stage = json.loads((out / RECORD).read_text(encoding="utf-8")).get("stage")
+    except (OSError, ValueError, AttributeError):
+        stage = None
+    return stage if isinstance(stage, str) and stage.isidentifier() else "stage"
+
+
+def remove_leftovers(directory: str | Path) -> None:
+    """Delete what writes killed halfway left in ``directory``: the temporary siblings
+    (``.NAME.tmp-HEX``) of :func:`~iamappo.common.files.write_atomic`. Only for a directory whose
+    lock this process holds, so no write of another process is in flight there."""
+    for entry in Path(directory).glob(".*.tmp-*"):
+        if entry.is_file():
+            entry.unlink(missing_ok=True)
 
 
 Stateful = Any

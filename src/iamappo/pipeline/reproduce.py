@@ -11,27 +11,39 @@ this run asks for, and its ``upstream`` identities are those of the artifacts up
 second run therefore skips every stage; a changed parameter re-runs that stage and, through the
 identities, everything downstream of it. A stage that was interrupted (a directory without a
 record) resumes from its last checkpoint; one started under another configuration starts again.
+
+A run holds the lock of its root (:mod:`iamappo.common.lock`) for as long as :meth:`Pipeline.run`
+runs, and each stage's lock while the stage runs, so a second writer is refused at once; it marks
+the root with :data:`MARKER`, by which the stage commands refuse to write into its stages
+(:func:`refuse_stage_of_run`).
 """
 
 from __future__ import annotations
 
+import json
 import logging
-import shutil
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
-from iamappo.common.artifact import has_artifact, read_artifact
-from iamappo.common.errors import CheckpointError, ConfigMismatchError
+from iamappo.common.artifact import RECORD, has_artifact, read_artifact
+from iamappo.common.errors import CheckpointError, ConfigError, ConfigMismatchError
+from iamappo.common.files import write_atomic
+from iamappo.common.lock import clear, holding
+from iamappo.common.run import remove_leftovers
 from iamappo.evaluation.evaluate import evaluate_methods, evaluation_config, write
-from iamappo.evaluation.methods import Artifacts
+from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
-from iamappo.pipeline.presets import STAGES, Preset, preset
+from iamappo.pipeline.presets import STAGES, UPSTREAM, Preset, preset
 from iamappo.stages import distill, finetune, imitate, teacher
 
 log = logging.getLogger(__name__)
+
+MARKER = "pipeline.json"
+"""The file that marks a directory as a reproduce run's root: its preset and seed (JSON)."""
+MARKER_FORMAT = "iamappo-pipeline"
 
 
 class Pipeline:
@@ -61,23 +73,34 @@ class Pipeline:
         """
         out = self.root / name
         ids = {u: read_artifact(self.root / u).identity() for u in upstream}
-        if has_artifact(out):
-            reason = self._stale(out, dict(config), ids)
-            if reason is None:
-                return out
-            log.info("%s: %s, running it again", name, reason)
-            shutil.rmtree(out)
-        if out.exists():  # interrupted: resume, unless it was started under another config
-            try:
-                run(out, True)
-            except ConfigMismatchError as err:
-                log.info("%s: started under another configuration (%s), starting again", name, err)
-                shutil.rmtree(out)
+        fresh = not out.exists()
+        with holding(out):  # the stage's own lock too: a library call may write it directly
+            if has_artifact(out):
+                reason = self._stale(out, dict(config), ids)
+                if reason is None:
+                    return out
+                log.info("%s: %s, running it again", name, reason)
+                self._restart(out)
+                fresh = True
+            if fresh:
                 run(out, False)
-        else:
-            run(out, False)
+            else:  # interrupted: resume, unless it was started under another config
+                remove_leftovers(out)
+                try:
+                    run(out, True)
+                except ConfigMismatchError as err:
+                    log.info("%s: started under another config (%s), starting again", name, err)
+                    self._restart(out)
+                    run(out, False)
         self.ran.append(name)
         return out
+
+    @staticmethod
+    def _restart(out: Path) -> None:
+        """Empty a stage directory this run holds, its record first (a crash halfway leaves no
+        record over missing files), keeping its lock."""
+        (out / RECORD).unlink(missing_ok=True)
+        clear(out)
 
     @staticmethod
     def _stale(out: Path, config: dict[str, Any], ids: dict[str, Any]) -> str | None:
@@ -93,9 +116,47 @@ class Pipeline:
         return None
 
     def run(self) -> dict[str, Path]:
-        """Every stage in order (the report last); returns each stage's directory."""
+        """Every stage in order (the report last); returns each stage's directory.
+
+        Holds the root's lock throughout (LockError at once if another process holds it) and
+        marks the root with :data:`MARKER` first.
+        """
+        with holding(self.root):
+            self._mark()
+            return self._run_stages()
+
+    def _mark(self) -> None:
+        """Write :data:`MARKER` (preset and seed) unless it already says so."""
+        document = {
+            "format": MARKER_FORMAT,
+            "version": 1,
+            "preset": self.preset.name,
+            "seed": self.preset.seed,
+        }
+        text = json.dumps(document, indent=2) + "\n"
+        path = self.root / MARKER
+        try:
+            if path.read_text(encoding="utf-8") == text:
+                return
+        except (OSError, UnicodeDecodeError):
+            pass
+        write_atomic(path, text.encode("utf-8"))
+
+    def run_stage(self, name: str) -> bool:
+        """Stage ``name`` alone (its upstream stages must be finished), without the root's lock,
+        so that stages of one run can run side by side in several processes (``iamappo sweep``;
+        each still holds its own stage's lock). True if it ran, False if its record was
+        current."""
+        if name not in STAGES:
+            raise ConfigError(f"stage {name!r}: expected one of {list(STAGES)}")
+        self._mark()
+        before = len(self.ran)
+        self._steps()[name]()
+        return len(self.ran) > before
+
+    def _steps(self) -> dict[str, Callable[[], Path]]:
         p = self.preset
-        steps: dict[str, Callable[[], Path]] = {
+        return {
             "teacher8": lambda: self._teacher("teacher8", p.teacher8),
             "teacher4": lambda: self._teacher("teacher4", p.teacher4),
             "distill": self._distill,
@@ -105,6 +166,9 @@ class Pipeline:
             "evaluate": self._evaluate,
             "report": self._report,
         }
+
+    def _run_stages(self) -> dict[str, Path]:
+        p, steps = self.preset, self._steps()
         total = sum(p.seconds.get(name, 1.0) for name in STAGES)
         dirs: dict[str, Path] = {}
         with tqdm(
@@ -135,7 +199,7 @@ class Pipeline:
         return self.stage(
             "distill",
             config.to_dict(),
-            ["teacher8", "teacher4"],
+            list(UPSTREAM["distill"]),
             lambda out, resume: distill.train(config, teachers, out, resume, self.progress),
         )
 
@@ -144,7 +208,7 @@ class Pipeline:
         return self.stage(
             "imitate",
             config.to_dict(),
-            ["distill"],
+            list(UPSTREAM["imitate"]),
             lambda out, resume: imitate.train(
                 config, self.root / "distill", out, resume, self.progress
             ),
@@ -155,7 +219,7 @@ class Pipeline:
         return self.stage(
             name,
             config.to_dict(),
-            ["distill"] + (["imitate"] if under is not None else []),
+            list(UPSTREAM[name]),
             lambda out, resume: finetune.train(
                 config, self.root / "distill", out, under, resume, self.progress
             ),
@@ -164,7 +228,7 @@ class Pipeline:
     def _evaluate(self) -> Path:
         p = self.preset
         artifacts = Artifacts.in_run(self.root)
-        names = ["RAN", "CE", "AT", "LF", "IL", "IA"]
+        names = list(METHODS)
 
         def run(out: Path, resume: bool) -> None:
             result = evaluate_methods(
@@ -173,14 +237,14 @@ class Pipeline:
             write(result, out)
 
         config = evaluation_config(p.episodes, p.eval_seed, names)
-        return self.stage("evaluate", config, list(artifacts.given()), run)
+        return self.stage("evaluate", config, list(UPSTREAM["evaluate"]), run)
 
     def _report(self) -> Path:
         config = report_config(self.preset.name, self.preset.seed)
         return self.stage(
             "report",
             config,
-            ["evaluate"],
+            list(UPSTREAM["report"]),
             lambda out, _: write_report(self.root, out, config, self.device),
         )
 
@@ -196,3 +260,42 @@ def reproduce(
     ``root/report``."""
     chosen = preset(preset_name).with_seed(seed)
     return Pipeline(root, chosen, progress=progress, device=device).run()["report"]
+
+
+def refuse_stage_of_run(out: str | Path, option: str = "--out") -> None:
+    """Raise ConfigError if ``out`` is the root of a reproduce run or a directory in it (its
+    parent holds :data:`MARKER`): those are the pipeline's to write. A stage written there by
+    another command would replace a finished stage behind the run's cache. ``option`` names
+    the command-line option in the message.
+    """
+    given = Path(out)
+    here = given.resolve()
+    for root, shown, what in (
+        (here.parent, given.parent, f"the {here.name} stage"),
+        (here, given, "the root"),
+    ):
+        marker = root / MARKER
+        if marker.is_file():
+            preset_name, seed = _marked(marker)
+            again = f"iamappo reproduce --preset {preset_name} --out {shown}"
+            again += f" --seed {seed}" if seed else ""
+            raise ConfigError(
+                f"{option} {out} is {what} of the reproduce run {shown} (preset {preset_name}), "
+                f"which only that run writes: use `{again}` to build or resume its stages, or "
+                f"another {option}"
+            )
+
+
+def _marked(marker: Path) -> tuple[str, int]:
+    """(preset, seed) of a :data:`MARKER` file; ('PRESET', 0) where it cannot be read."""
+    try:
+        document = json.loads(marker.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        document = None
+    if not isinstance(document, dict):
+        return "PRESET", 0
+    name, seed = document.get("preset"), document.get("seed")
+    return (
+        name if isinstance(name, str) and name.isidentifier() else "PRESET",
+        seed if isinstance(seed, int) and not isinstance(seed, bool) else 0,
+    )
