@@ -15,6 +15,7 @@ import torch
 
 from iamappo.common.checkpoint import latest_checkpoint, load_checkpoint
 from iamappo.common.errors import CheckpointError, TrainingError
+from iamappo.common.lock import LOCK
 from iamappo.common.runlog import read_csv
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.env.core import TERMS, observe
@@ -25,6 +26,8 @@ from iamappo.mappo.trainer import (
     MAPPO,
     REWARDS,
     Task,
+    clipped_surrogate,
+    clipped_value_loss,
     collect_rollout,
     total_reward,
     train,
@@ -230,6 +233,7 @@ def test_a_run_directory_is_not_overwritten_without_resume(tmp_path: Path) -> No
         run(tmp_path)
     # the trainer writes checkpoints and logs only: the stage that called it writes the artifact
     assert sorted(p.name for p in tmp_path.iterdir()) == [
+        LOCK,  # the run directory's lock (common.lock)
         "checkpoints",
         "metrics.csv",
         "tensorboard",
@@ -272,3 +276,75 @@ def test_held_std_and_frozen_input_statistics_survive_training(tmp_path: Path) -
     learner = run(tmp_path / "free", dataclasses.replace(TINY, checkpoint_every=4))
     assert not torch.equal(learner.actor.log_std.detach(), torch.full((2,), TINY.init_log_std))
     assert float(learner.actor.obs_norm.count) > 1.0
+
+
+# ---- the losses against hand-computed numbers (an oracle for the clipping) ----
+EPS = 0.2
+F64 = torch.float64
+
+
+def test_the_clipped_surrogate_matches_hand_computed_numbers() -> None:
+    # loss = -min(r A, clip(r, 1 - eps, 1 + eps) A), eps = 0.2, computed by hand
+    cases = [  # (ratio, advantage, loss, d loss / d ratio)
+        (1.1, 1.0, -1.1, -1.0),  # inside the clip range: r A
+        (0.9, -1.0, 0.9, 1.0),  # inside, negative advantage
+        (1.5, 2.0, -2.4, 0.0),  # above, A > 0: clipped to 1.2 A, no gradient
+        (0.5, 1.0, -0.5, -1.0),  # below, A > 0: the unclipped r A is the pessimistic one
+        (1.5, -1.0, 1.5, 1.0),  # above, A < 0: the unclipped r A is the pessimistic one
+        (0.5, -2.0, 1.6, 0.0),  # below, A < 0: clipped to 0.8 A, no gradient
+        (1.2, 1.0, -1.2, -1.0),  # on the upper bound
+        (0.7, -1.0, 0.8, 0.0),  # below the lower bound 0.8, A < 0: clipped
+    ]
+    ratio = torch.tensor([c[0] for c in cases], dtype=F64, requires_grad=True)
+    adv = torch.tensor([c[1] for c in cases], dtype=F64)
+    loss = clipped_surrogate(ratio, adv, EPS)
+    assert loss.shape == ratio.shape  # per sample
+    assert torch.allclose(loss, torch.tensor([c[2] for c in cases], dtype=F64), atol=1e-12)
+    loss.sum().backward()
+    assert torch.allclose(ratio.grad, torch.tensor([c[3] for c in cases], dtype=F64))
+
+
+def test_the_clipped_surrogate_shares_a_team_advantage_across_agents() -> None:
+    ratio = torch.tensor([[1.5, 0.5], [1.0, 1.3]], dtype=F64)  # [M = 2 envs, N = 2 agents]
+    adv = torch.tensor([[1.0], [-2.0]], dtype=F64)  # [M, 1]: one advantage per env
+    want = torch.tensor([[-1.2, -0.5], [2.0, 2.6]], dtype=F64)
+    assert torch.allclose(clipped_surrogate(ratio, adv, EPS), want, atol=1e-12)
+
+
+def test_the_clipped_value_loss_matches_hand_computed_numbers() -> None:
+    # loss = 1/2 max((v - t)^2, (v_old + clip(v - v_old, -eps, eps) - t)^2), eps = 0.2
+    cases = [  # (v, v_old, target, loss)
+        (1.1, 1.0, 2.0, 0.405),  # inside the clip: (1.1 - 2)^2 / 2
+        (1.5, 1.0, 2.0, 0.32),  # above, moving towards t: the clipped 1.2 is further, (0.8)^2/2
+        (1.5, 1.0, 1.0, 0.125),  # above, past t: the unclipped is further, (0.5)^2/2
+        (0.5, 1.0, 0.0, 0.32),  # below, towards t: clipped 0.8, (0.8)^2/2
+        (0.5, 1.0, 2.0, 1.125),  # below, away from t: unclipped, (1.5)^2/2
+        (0.9, 1.0, 0.9, 0.0),  # on the target
+    ]
+    v = torch.tensor([c[0] for c in cases], dtype=F64, requires_grad=True)
+    v_old = torch.tensor([c[1] for c in cases], dtype=F64)
+    target = torch.tensor([c[2] for c in cases], dtype=F64)
+    loss = clipped_value_loss(v, v_old, target, EPS)
+    assert loss.shape == v.shape  # per sample
+    assert torch.allclose(loss, torch.tensor([c[3] for c in cases], dtype=F64), atol=1e-12)
+    loss.sum().backward()  # where the clipped term wins, v gets no gradient
+    assert torch.allclose(v.grad, torch.tensor([-0.9, 0.0, 0.5, 0.0, -1.5, 0.0], dtype=F64))
+
+
+def test_the_trainer_uses_the_tested_losses(tmp_path: Path, monkeypatch) -> None:
+    import iamappo.mappo.trainer as trainer
+
+    calls = {"surrogate": 0, "value": 0}
+
+    def counted(name, loss):
+        def wrapper(*args):
+            calls[name] += 1
+            return loss(*args)
+
+        return wrapper
+
+    monkeypatch.setattr(trainer, "clipped_surrogate", counted("surrogate", clipped_surrogate))
+    monkeypatch.setattr(trainer, "clipped_value_loss", counted("value", clipped_value_loss))
+    run(tmp_path, dataclasses.replace(TINY, total_env_steps=20))
+    # one iteration: update_epochs x num_minibatches minibatches, each through both losses
+    assert calls == {"surrogate": 4, "value": 4}

@@ -57,6 +57,33 @@ UPDATE_COLUMNS = (
 )
 
 
+def clipped_surrogate(
+    ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float
+) -> torch.Tensor:
+    """PPO's clipped surrogate loss per sample: ``-min(r A, clip(r, 1 - eps, 1 + eps) A)``.
+
+    ``ratio`` is pi(a | o) / pi_old(a | o); ``advantages`` broadcast against it (``[M, 1]``
+    team advantages are shared by the agents of an env); ``clip_coef`` is eps. The minimum is
+    the pessimistic bound: a ratio pushed past 1 + eps (A > 0) or below 1 - eps (A < 0) earns
+    nothing more and gets no gradient, a ratio that moved the other way keeps its full loss.
+    """
+    clipped = ratio.clamp(1 - clip_coef, 1 + clip_coef)
+    return -torch.min(ratio * advantages, clipped * advantages)
+
+
+def clipped_value_loss(
+    v: torch.Tensor, v_old: torch.Tensor, target: torch.Tensor, value_clip: float
+) -> torch.Tensor:
+    """The PPO2-style clipped value loss per sample:
+    ``1/2 max((v - t)^2, (v_old + clip(v - v_old, -eps, eps) - t)^2)``, eps = ``value_clip``.
+
+    The maximum is the pessimistic bound: a value that moved more than eps from ``v_old``
+    towards the target gains nothing (and gets no gradient) beyond the clipped step.
+    """
+    v_clipped = v_old + (v - v_old).clamp(-value_clip, value_clip)
+    return 0.5 * torch.max((v - target) ** 2, (v_clipped - target) ** 2)
+
+
 def total_reward(terms: RewardTerms) -> torch.Tensor:
     """Each agent's share ``[B, N]`` of R(t), the paper's reward."""
     return terms.paper_share()
@@ -218,12 +245,11 @@ class MAPPO:
         logp = self.actor.log_prob(self.actor(obs), action)  # [M, N]
         logratio = logp - logp_old
         ratio = logratio.exp()
-        pg_loss = -torch.min(ratio * adv, ratio.clamp(1 - c.clip_coef, 1 + c.clip_coef) * adv)
+        pg_loss = clipped_surrogate(ratio, adv, c.clip_coef)
         actor_loss = pg_loss.mean() - c.ent_coef * self.actor.entropy()
         # value: PPO2-style clipped loss in normalised units
         v = self.critic(state).reshape(v_old.shape)
-        v_clipped = v_old + (v - v_old).clamp(-c.value_clip, c.value_clip)
-        value_loss = 0.5 * torch.max((v - target) ** 2, (v_clipped - target) ** 2).mean()
+        value_loss = clipped_value_loss(v, v_old, target, c.value_clip).mean()
         if not (torch.isfinite(actor_loss) and torch.isfinite(value_loss)):
             raise TrainingError(
                 f"non-finite loss (policy {actor_loss.item()}, value {value_loss.item()}): "
