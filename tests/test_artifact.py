@@ -2,13 +2,16 @@
 refused; no pickle; every stage's record reads back through the one reader."""
 
 import dataclasses
+import hashlib
 import json
 import pickle
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
 import torch
+from safetensors.torch import save as save_tensors
 
 from iamappo.common.artifact import (
     RECORD,
@@ -19,6 +22,7 @@ from iamappo.common.artifact import (
     write_artifact,
 )
 from iamappo.common.errors import CheckpointError
+from iamappo.common.lock import LOCK
 from iamappo.common.networks import GaussianActor
 from iamappo.env import FMAConfig
 from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim
@@ -270,6 +274,7 @@ def test_every_stage_records_its_artifact(pipeline: dict[str, Path]) -> None:
         assert record.env == SMALL_ENV.to_dict(), name
         assert sorted(record.files) == [WEIGHTS], name
         assert sorted(p.name for p in pipeline[name].iterdir()) == [
+            LOCK,  # the run directory's lock (common.lock)
             RECORD,
             "checkpoints",
             "metrics.csv",
@@ -333,3 +338,161 @@ def test_a_tampered_record_is_refused(pipeline: dict[str, Path], tmp_path: Path)
             tampered(pipeline, "imitate", tmp_path, upstream={"distill": forged["distill"]}),
             pipeline["distill"],
         )
+
+
+# ---- untrusted records: the declared network is checked before anything is built ----
+def built_on(monkeypatch: pytest.MonkeyPatch, cls: type) -> list[str]:
+    """The default device of every ``cls.from_spec`` call from now on ("meta": nothing
+    allocated; "cpu": a real network)."""
+    devices: list[str] = []
+    real = cls.from_spec.__func__
+
+    def spy(klass, spec, state=None):
+        devices.append(torch.empty(0).device.type)  # the default device now
+        return real(klass, spec, state)
+
+    monkeypatch.setattr(cls, "from_spec", classmethod(spy))
+    return devices
+
+
+def safetensors_header(entries: dict) -> bytes:
+    """A safetensors file's first bytes: 8-byte little-endian length, then the JSON header."""
+    text = json.dumps(entries).encode()
+    return len(text).to_bytes(8, "little") + text
+
+
+def rehash(saved: Path, name: str = WEIGHTS) -> None:
+    """Make the record's sha256 of ``name`` match the file again (a forger can do that)."""
+    doc = json.loads((saved / RECORD).read_text())
+    doc["files"][name] = hashlib.sha256((saved / name).read_bytes()).hexdigest()
+    (saved / RECORD).write_text(json.dumps(doc))
+
+
+HUGE = 10**6
+
+
+def test_a_record_declaring_a_huge_network_is_refused_without_building_it(
+    saved: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    devices = built_on(monkeypatch, GaussianActor)
+    edit(saved, network={"obs_dim": HUGE, "act_dim": 2, "hidden_sizes": [HUGE]})
+    start = time.perf_counter()
+    with pytest.raises(CheckpointError, match=rf"{RECORD}.*1000000.*MAX_DIM"):
+        read_artifact(saved).module(GaussianActor)
+    assert time.perf_counter() - start < 1.0
+    assert "cpu" not in devices  # never built for real (10^12 weights: 4 TB)
+
+
+def test_weights_declaring_a_huge_tensor_are_refused_from_the_header(
+    saved: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the header of a 10^6 x 10^6 network's weights; the file holds no data at all
+    spec = {"obs_dim": HUGE, "act_dim": 2, "hidden_sizes": [HUGE]}
+    with torch.device("meta"):
+        shapes = GaussianActor.from_spec(spec).state_dict()
+    devices = built_on(monkeypatch, GaussianActor)
+    header = {
+        k: {"dtype": "F32", "shape": list(v.shape), "data_offsets": [0, 0]}
+        for k, v in shapes.items()
+    }
+    (saved / WEIGHTS).write_bytes(safetensors_header(header))
+    rehash(saved)
+    edit(saved, network={"obs_dim": 8, "act_dim": 2, "hidden_sizes": [8]})
+    with pytest.raises(CheckpointError, match=rf"{WEIGHTS}.*1000000.*MAX_DIM"):
+        read_artifact(saved).module(GaussianActor)
+    assert devices == []
+
+
+@pytest.mark.parametrize(
+    "length, says",
+    [
+        (1 << 40, "header of 1099511627776 bytes"),  # larger than the file and the cap
+        (3, "not valid JSON"),
+    ],
+)
+def test_a_weights_file_with_a_bad_header_is_refused(saved: Path, length: int, says: str) -> None:
+    (saved / WEIGHTS).write_bytes(length.to_bytes(8, "little") + b"[1, 2, 3]")
+    rehash(saved)
+    with pytest.raises(CheckpointError, match=says):
+        read_artifact(saved).module(GaussianActor)
+
+
+@pytest.mark.parametrize(
+    "network, says",
+    [
+        ({"obs_dim": ENV.team_obs_dim, "act_dim": 2, "hidden_sizes": [8, 8]}, r"\[8, 8\]"),
+        ({"obs_dim": ENV.team_obs_dim, "act_dim": 3, "hidden_sizes": [8, 4]}, "log_std"),
+        ({"obs_dim": ENV.team_obs_dim, "act_dim": 2, "hidden_sizes": [8]}, "mean.net.4"),
+        ({"obs_dim": ENV.team_obs_dim, "act_dim": 2, "hidden_sizes": [8, 4, 4]}, "mean.net.6"),
+    ],
+)
+def test_a_spec_that_lies_about_the_weights_is_refused_before_building(
+    saved: Path, monkeypatch: pytest.MonkeyPatch, network: dict, says: str
+) -> None:
+    devices = built_on(monkeypatch, GaussianActor)
+    edit(saved, network=network)
+    with pytest.raises(CheckpointError, match=rf"{RECORD}.*do not fit the network.*{says}"):
+        read_artifact(saved).module(GaussianActor)
+    assert devices == ["meta"]  # the shapes it implies were compared, nothing was built
+
+
+def test_weights_of_another_dtype_are_refused(saved: Path) -> None:
+    actor = trained_looking_actor()
+    state = {k: v.double() for k, v in actor.state_dict().items()}  # float64 weights
+    (saved / WEIGHTS).write_bytes(save_tensors(state))
+    rehash(saved)
+    with pytest.raises(CheckpointError, match=r"mean.net.0.weight: F64 \[8, 34\], expected F32"):
+        read_artifact(saved).module(GaussianActor)
+
+
+def test_a_division_policy_spec_is_checked_against_its_weights(tmp_path: Path) -> None:
+    pi_f = DivisionPolicy(division_feature_dim(8, 2, "o"), 2, (6,), features="o")
+    out = tmp_path / "imitate"
+    write_artifact(
+        out,
+        stage="imitate",
+        kind="division_policy",
+        files={WEIGHTS: state_bytes(pi_f)},
+        config={},
+        upstream={},
+        network=pi_f.spec(),
+    )
+    assert read_artifact(out).module(DivisionPolicy).spec() == pi_f.spec()
+    edit(out, network={**pi_f.spec(), "hidden_sizes": [HUGE, HUGE]})
+    with pytest.raises(CheckpointError, match="MAX_DIM"):
+        read_artifact(out).module(DivisionPolicy)
+    edit(out, network={**pi_f.spec(), "num_formations": 3})
+    with pytest.raises(CheckpointError, match="do not fit the network"):
+        read_artifact(out).module(DivisionPolicy)
+
+
+def test_the_limits_admit_every_network_the_package_trains() -> None:
+    from iamappo.common.artifact import MAX_DIM, MAX_LAYERS, MAX_PARAMS
+
+    assert MAX_DIM >= 1024 and MAX_LAYERS >= 8 and MAX_PARAMS >= 10**7
+    with torch.device("meta"):  # far past any preset
+        big = GaussianActor(1024, 2, [1024] * 8, init_log_std=0.0)
+    assert sum(p.numel() for p in big.state_dict().values()) < MAX_PARAMS
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"kind": "policy"}, "kind 'policy' is not one of"),
+        ({"upstream": {"distill": []}}, "upstream 'distill'"),
+        ({"upstream": {"distill": {"stage": "distill", "kind": "actor"}}}, "upstream 'distill'"),
+        ({"upstream": {"d": {"stage": "distill", "kind": "actor", "files": {"w": 3}}}}, "'d'"),
+    ],
+)
+def test_a_record_with_a_bad_kind_or_upstream_is_refused(
+    saved: Path, changes: dict, message: str
+) -> None:
+    edit(saved, **changes)
+    with pytest.raises(CheckpointError, match=message):
+        read_artifact(saved)
+
+
+def test_a_changed_kind_is_refused_by_the_loader(saved: Path) -> None:
+    edit(saved, kind="division_policy")
+    with pytest.raises(CheckpointError, match="kind 'division_policy', expected 'actor'"):
+        teacher.load(saved)

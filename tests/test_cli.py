@@ -2,9 +2,12 @@
 every command end to end (the stage commands on the teachers of one smoke reproduce run)."""
 
 import contextlib
+import errno
 import io
 import json
+import os
 import re
+import shutil
 from pathlib import Path
 
 import pytest
@@ -14,6 +17,7 @@ from PIL import Image
 import iamappo
 from iamappo import cli
 from iamappo.cli import main, parse
+from iamappo.common.errors import ConfigError
 from iamappo.env.config import FMAConfig
 from iamappo.evaluation.methods import METHODS
 from iamappo.mappo.trainer import REWARDS
@@ -363,3 +367,230 @@ def test_the_stage_commands_chain_through_their_directories(smoke, tmp_path, cap
     finetune.load(f, s, i)
     rc, _, err = run(argv, capsys)  # the run exists: refused without --resume
     assert rc == 1 and err.count("\n") == 1 and "already holds a run" in err
+
+
+# ---- one clear line for every user error (exit 2; the traceback only with --debug) ----
+NOT_UTF8 = os.fsdecode(b"runs/bad\xff")
+"""A path that is not UTF-8 (its byte 0xff becomes a lone surrogate in str)."""
+RENDER_CE = ["render", "--pretrained", "--method", "CE", "--out"]
+
+
+def one_line(rc: int, out: str, err: str) -> str:
+    """The one line of a refused command (exit 2, nothing on stdout, no traceback)."""
+    assert (rc, out) == (2, ""), (rc, out, err)
+    assert err.count("\n") == 1 and err.startswith("iamappo"), err
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["comm", "--episodes", "0"], "integer >= 1"),
+        (["evaluate", "--pretrained", "--episodes", "1"], "integer >= 2"),
+        (["evaluate", "--pretrained", "--methods", "XYZ"], "unknown method 'XYZ'"),
+        (["distill", "--teachers", "a", "b", "--out", "o", "--episodes", "-1"], "integer >= 0"),
+        (["imitate", "--distill", "d", "--out", "o", "--episodes", "-1"], "integer >= 0"),
+        (["evaluate-teacher", "--run", "r", "--episodes", "0"], "integer >= 1"),
+        (["plot", "r", "--out", "p.png", "--window", "0"], "integer >= 1"),
+        ([*RENDER_CE, "a.gif", "--seed", "99999999999999999999"], "--seed"),
+        (["evaluate", "--pretrained", "--seed", "-1"], "--seed"),
+        (["reproduce", "--seed", str(2**32)], "--seed"),
+        (["comm", "--seed", "1e3"], "--seed"),
+        (["demo", "--seed", "x"], "--seed"),
+        (["evaluate-distill", "--run", "d", "--teachers", "a", "b", "--seed", "-2"], "--seed"),
+        (["distill", "--teachers", "a", "b", "--out", "o", "--seed", str(2**40)], "--seed"),
+        ([*RENDER_CE, "a.png"], "'.gif'"),
+        (["plot", "r", "--out", "p.txt"], "--out"),
+    ],
+)
+def test_counts_seeds_and_file_types_are_refused_before_any_work(
+    argv, says, trained, capsys, tmp_path, monkeypatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert says in one_line(*run(argv, capsys))
+    assert trained == {}  # no stage was trained
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["teacher", "--formation", "4", "--out", "{}"],
+        ["distill", "--teachers", "a", "b", "--out", "{}"],
+        ["imitate", "--distill", "d", "--out", "{}"],
+        ["finetune", "--rule", "ce", "--distill", "d", "--out", "{}"],
+        ["reproduce", "--preset", "smoke", "--out", "{}"],
+        ["evaluate", "--pretrained", "--out", "{}"],
+        ["demo", "--out", "{}"],
+        ["render", "--pretrained", "--method", "CE", "--out", "{}.gif"],
+        ["plot", "r", "--out", "{}.png"],
+    ],
+)
+@pytest.mark.parametrize("where", ["file", "file/under"])
+def test_an_out_that_is_a_file_or_under_one_is_refused_before_any_work(
+    command, where, trained, capsys, tmp_path, monkeypatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    Path("file").write_text("not a directory\n")
+    if command[0] in ("render", "plot") and where == "file":
+        Path("file.gif").mkdir()  # a file option that names a directory
+        Path("file.png").mkdir()
+    argv = [part.replace("{}", where) for part in command]
+    err = one_line(*run(argv, capsys))
+    assert "--out" in err and "file" in err
+    assert trained == {}
+    assert Path("file").read_text() == "not a directory\n"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["teacher", "--formation", "4", "--out", NOT_UTF8],
+        ["evaluate", "--run", NOT_UTF8, "--episodes", "2"],
+        ["comm", "--config", NOT_UTF8 + ".yaml"],
+        ["distill", "--teachers", NOT_UTF8, "b", "--out", "o"],
+        ["plot", NOT_UTF8, "--out", "p.png"],
+    ],
+)
+def test_a_path_that_is_not_utf8_is_refused_up_front(
+    argv, trained, capsys, tmp_path, monkeypatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    err = one_line(*run(argv, capsys))
+    assert "not UTF-8" in err and "runs/bad" in err
+    assert trained == {} and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "content, says",
+    [
+        (b"env: {episode_length: [1,\n", "not valid YAML"),
+        (bytes(range(256)), "not a text file"),
+        (b"- 1\n- 2\n", "mapping"),
+    ],
+)
+def test_a_bad_config_file_is_one_line(content, says, capsys, tmp_path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_bytes(content)
+    err = one_line(*run(["comm", "--config", str(path)], capsys))
+    assert says in err and str(path) in err
+
+
+def test_debug_shows_the_traceback(capsys, tmp_path) -> None:
+    missing = str(tmp_path / "missing.yaml")
+    command = ["comm", "--config", missing]
+    one_line(*run(command, capsys))
+    for argv in (["--debug", *command], [*command, "--debug"]):
+        with pytest.raises(ConfigError, match="no such config file"):
+            main(argv)
+    assert parse(["--debug", "comm"]).debug and parse(["comm", "--debug"]).debug
+    assert not parse(["comm"]).debug
+
+
+def test_plot_refuses_a_directory_without_training_curves(smoke, capsys, tmp_path) -> None:
+    root = smoke[0]
+    err = one_line(*run(["plot", str(root / "evaluate"), "--out", str(tmp_path / "p.png")], capsys))
+    assert "evaluate" in err and "not a training run" in err
+    err = one_line(*run(["plot", str(tmp_path), "--out", str(tmp_path / "p.png")], capsys))
+    assert "metrics.csv" in err
+    argv = ["plot", str(root / "teacher8"), "--out", str(tmp_path / "p.png"), "--columns", "nope"]
+    err = one_line(*run(argv, capsys))
+    assert "'nope'" in err and "episode/R" in err
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_distill_refuses_an_evaluation_seed_it_trains_on_before_training(trained, capsys) -> None:
+    argv = [*STAGE_COMMANDS["distill"][:-2], "--episodes", "2", "--seed", "1"]
+    err = one_line(*run(argv, capsys))
+    assert "--seed 1" in err and "trained on" in err
+    assert trained == {}
+
+
+TINY_TEACHER = [
+    "teacher", "--formation", "4", "mappo.total_env_steps=40", "mappo.num_envs=4",
+    "mappo.rollout_steps=5", "episode_length=10",
+]  # fmt: skip
+
+
+def test_a_full_disk_is_one_line_naming_the_device(monkeypatch, capsys, tmp_path) -> None:
+    import iamappo.common.artifact as artifact
+
+    def full(path, data):  # what a write on a full disk raises: no file name
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(artifact, "write_atomic", full)
+    out = tmp_path / "t4"
+    rc, printed, err = run([*TINY_TEACHER, "--out", str(out)], capsys)
+    assert (rc, printed) == (2, "") and "Traceback" not in err
+    err = err.splitlines()[-1]  # after the progress bar
+    assert err.startswith("iamappo: file error: no space left on ")
+    mount = cli.mount_point(out)
+    assert f"no space left on {cli.device_of(mount)} (mounted at {mount})" in err
+    assert str(out) in err and "intact" in err and "--resume" in err
+    assert cli.device_of(mount)  # a device name, or at least its number
+
+
+@pytest.mark.parametrize(
+    "error, says",
+    [
+        (OSError(errno.EROFS, os.strerror(errno.EROFS)), "read-only"),
+        (PermissionError(errno.EACCES, os.strerror(errno.EACCES)), "permission denied"),
+    ],
+)
+def test_a_read_only_disk_is_one_line(error, says, monkeypatch, capsys, tmp_path) -> None:
+    import iamappo.common.artifact as artifact
+
+    def refuse(path, data):
+        if isinstance(error, PermissionError):
+            error.filename = str(path)  # open() names the file it may not write
+        raise error
+
+    monkeypatch.setattr(artifact, "write_atomic", refuse)
+    argv = ["evaluate", "--pretrained", "--methods", "CE", "--episodes", "2"]
+    err = one_line(*run([*argv, "--out", str(tmp_path / "ev")], capsys))
+    assert says in err.lower() and str(tmp_path / "ev") in err
+
+
+@pytest.mark.parametrize(
+    "tamper, says",
+    [
+        (lambda d: "[]", "not an iamappo artifact record"),
+        (lambda d: json.dumps({k: v for k, v in d.items() if k != "network"}), "'network'"),
+        (lambda d: json.dumps({**d, "network": {"obs_dim": 34, "act_dim": 2}}), "hidden_sizes"),
+        (lambda d: "{not json", "not valid JSON"),
+        (lambda d: json.dumps({**d, "stage": "distill"}), "not one of stage teacher"),
+    ],
+)
+def test_a_tampered_record_is_one_line_naming_the_file(
+    tamper, says, smoke, capsys, tmp_path
+) -> None:
+    run_dir = tmp_path / "teacher8"
+    shutil.copytree(smoke[0] / "teacher8", run_dir)
+    record = run_dir / "artifact.json"
+    record.write_text(tamper(json.loads(record.read_text())))
+    err = one_line(*run(["evaluate-teacher", "--run", str(run_dir), "--episodes", "2"], capsys))
+    assert says in err and str(run_dir) in err and "AttributeError" not in err
+
+
+# ---- overrides are type-checked (issue 11, item 5), on the command line ----
+def test_a_float_override_in_e_notation_is_a_float(trained, capsys) -> None:
+    assert run([*STAGE_COMMANDS["teacher"], "mappo.actor_lr=3e-4"], capsys)[0] == 0
+    lr = trained["teacher"].mappo.actor_lr
+    assert lr == 3e-4 and type(lr) is float
+
+
+@pytest.mark.parametrize(
+    "pair, field",
+    [
+        ("env.contacts=disabled", "contacts"),  # was: contacts stayed on
+        ("env.episode_length=true", "episode_length"),  # was: 1
+        ("mappo.total_env_steps=1.5", "total_env_steps"),  # was: accepted
+    ],
+)
+def test_an_override_of_the_wrong_type_is_refused_naming_the_field(
+    pair, field, trained, capsys
+) -> None:
+    err = one_line(*run([*STAGE_COMMANDS["teacher"], pair], capsys))
+    assert field in err and pair.split("=")[1] in err.lower()
+    assert trained == {}

@@ -15,6 +15,7 @@ from PIL import Image
 from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact, state_bytes, write_artifact
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.files import sha256_file
+from iamappo.common.lock import LOCK
 from iamappo.common.networks import GaussianActor
 from iamappo.common.stats import mean_ci95
 from iamappo.env.config import FMAConfig
@@ -213,7 +214,7 @@ def test_write_records_the_files_and_what_was_evaluated(
     out = tmp_path / "eval"
     write(result, out)
     got = read_artifact(out, stage="evaluate", kind="metrics")
-    assert sorted(p.name for p in out.iterdir()) == sorted([*FILES, RECORD])
+    assert sorted(p.name for p in out.iterdir()) == sorted([*FILES, RECORD, LOCK])
     assert got.files == {name: sha256_file(out / name) for name in FILES}
     assert got.config == {"episodes": E, "seed": 7, "methods": list(METHODS)}
     assert got.upstream == {

@@ -10,15 +10,19 @@ from pathlib import Path
 import pytest
 import torch
 from PIL import Image
+from test_locks import elsewhere, held_elsewhere
 
 from iamappo.cli import main
 from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact
-from iamappo.common.errors import CheckpointError
-from iamappo.evaluation.evaluate import evaluate_methods, read_metrics
-from iamappo.evaluation.methods import Artifacts
+from iamappo.common.errors import CheckpointError, LockError, TrainingError
+from iamappo.common.lock import LOCK
+from iamappo.evaluation.evaluate import evaluate_methods, read_metrics, write
+from iamappo.evaluation.methods import METHODS, Artifacts
+from iamappo.evaluation.report import report_config, write_report
 from iamappo.evaluation.shipped import export_policies
 from iamappo.pipeline.presets import PRESETS, STAGES
-from iamappo.pipeline.reproduce import Pipeline
+from iamappo.pipeline.reproduce import MARKER, Pipeline
+from iamappo.stages import finetune, teacher
 
 SMOKE = PRESETS["smoke"]
 
@@ -60,7 +64,7 @@ def test_the_report_has_every_table_and_figure(smoke_run: Path) -> None:
     gif = Image.open(report / "episode_IA.gif")
     assert gif.n_frames == SMOKE.env.episode_length // 2 + 1
     doc = read_metrics(smoke_run / "evaluate")
-    assert list(doc["methods"]) == ["RAN", "CE", "AT", "LF", "IL", "IA"]
+    assert list(doc["methods"]) == list(METHODS)
     assert doc["episodes"] == SMOKE.episodes
 
 
@@ -193,3 +197,130 @@ def test_a_corrupt_checkpoint_is_reported_not_deleted(smoke_run: Path, tmp_path:
     with pytest.raises(CheckpointError):
         Pipeline(root, SMOKE, progress=False).run()
     assert newest.exists()  # the run is kept for the user to inspect or repair
+
+
+# ---- locks, and stages written behind the cache's back ----
+def files(root: Path) -> dict[Path, bytes]:
+    """Every file under ``root`` and its bytes, but the lock files (which name their holder)."""
+    return {p: p.read_bytes() for p in root.rglob("*") if p.is_file() and p.name != LOCK}
+
+
+def test_a_run_marks_its_root_and_gives_every_lock_back(smoke_run: Path) -> None:
+    assert json.loads((smoke_run / MARKER).read_text())["preset"] == "smoke"
+    stages = [smoke_run / name for name in STAGES]
+    assert elsewhere(smoke_run, *stages).returncode == 0  # run() returned: nothing is held
+
+
+def test_reading_a_run_takes_no_lock_and_writing_it_is_refused(
+    smoke_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    stages = [smoke_run / name for name in STAGES]
+    before = files(smoke_run)
+    with held_elsewhere(smoke_run, *stages) as other:  # a reproduce run at work on it
+        argv = ["evaluate", "--run", str(smoke_run), "--methods", "CE", "--episodes", "2"]
+        assert main([*argv, "--out", str(tmp_path / "ev")]) == 0
+        gif = tmp_path / "ce.gif"
+        assert main(["render", "--run", str(smoke_run), "--method", "CE", "--out", str(gif)]) == 0
+        png = tmp_path / "curves.png"
+        assert main(["plot", str(smoke_run / "teacher8"), "--out", str(png)]) == 0
+        teacher.load(smoke_run / "teacher8")
+        finetune.load(smoke_run / "finetune_il", smoke_run / "distill", smoke_run / "imitate")
+        says = rf"in use by process {other.pid}\b"
+        result = evaluate_methods(Artifacts.in_run(smoke_run), ["CE"], episodes=2, seed=0)
+        with pytest.raises(LockError, match=says):
+            write(result, smoke_run / "evaluate")
+        with pytest.raises(LockError, match=says):
+            write_report(smoke_run, smoke_run / "report", report_config("smoke", 0))
+        with pytest.raises(LockError, match=says):
+            Pipeline(smoke_run, SMOKE, progress=False).run()
+    capsys.readouterr()
+    assert files(smoke_run) == before
+
+
+def test_a_finished_stage_is_not_restarted_by_a_resume_without_checkpoints(
+    smoke_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = Path(shutil.copytree(smoke_run / "teacher8", tmp_path / "teacher8"))  # no run around it
+    shutil.rmtree(out / "checkpoints")
+    before = {p.name: p.read_bytes() for p in (out / RECORD, out / WEIGHTS, out / "metrics.csv")}
+    with pytest.raises(TrainingError, match=r"holds a finished teacher.*delete it or choose"):
+        teacher.train(SMOKE.teacher8, out, resume=True, progress=False)
+    tiny = ["mappo.total_env_steps=40", "mappo.num_envs=4", "mappo.rollout_steps=5"]
+    argv = ["teacher", "--formation", "8", "--out", str(out), "--resume", *tiny]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds a finished teacher" in err, err
+    assert {p.name: p.read_bytes() for p in (out / RECORD, out / WEIGHTS, out / "metrics.csv")} == (
+        before
+    )
+
+
+def test_the_stage_commands_refuse_a_stage_of_a_reproduce_run(
+    smoke_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the issue's `teacher --out runs/X/teacher8` (its checkpoints/ removed) and
+    # `evaluate --run R --methods CE --episodes 4 --out R/evaluate`
+    root = copy(smoke_run, tmp_path)
+    shutil.rmtree(root / "teacher8" / "checkpoints")
+    before = files(root)
+    tiny = ["mappo.total_env_steps=40", "mappo.num_envs=4", "mappo.rollout_steps=5"]
+    teachers = [str(root / "teacher8"), str(root / "teacher4")]
+    commands = [
+        ["teacher", "--formation", "8", "--out", str(root / "teacher8"), "--resume", *tiny],
+        ["teacher", "--formation", "4", "--out", str(root / "teacher4"), *tiny],
+        ["evaluate", "--run", str(root), "--methods", "CE", "--episodes", "4",
+         "--out", str(root / "evaluate")],
+        ["distill", "--teachers", *teachers, "--out", str(root / "distill"), "--episodes", "0",
+         "epochs=1"],
+        ["imitate", "--distill", str(root / "distill"), "--out", str(root / "imitate"),
+         "--episodes", "0", "epochs=1"],
+        ["finetune", "--rule", "ce", "--distill", str(root / "distill"),
+         "--out", str(root / "finetune_ce"), *tiny],
+        ["teacher", "--formation", "8", "--out", str(root), *tiny],  # the run's root itself
+    ]  # fmt: skip
+    for argv in commands:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        assert f"reproduce run {root}" in err and "(preset smoke)" in err, err
+        assert f"`iamappo reproduce --preset smoke --out {root}`" in err, err
+        assert "or another --out" in err, err
+    assert files(root) == before
+    pipeline = Pipeline(root, SMOKE, progress=False)
+    pipeline.run()
+    assert pipeline.ran == []  # the finished stages are the pipeline's own, untouched
+    out = tmp_path / "elsewhere"  # any other --out is the user's
+    argv = ["evaluate", "--run", str(root), "--methods", "CE", "--episodes", "4"]
+    assert main([*argv, "--out", str(out)]) == 0
+
+
+def test_an_evaluation_written_behind_the_cache_is_run_again(
+    smoke_run: Path, tmp_path: Path
+) -> None:
+    # what `evaluate --out R/evaluate` did before the CLI refused it, through the library
+    root = copy(smoke_run, tmp_path)
+    result = evaluate_methods(Artifacts.in_run(root), ["CE"], episodes=4, seed=SMOKE.eval_seed)
+    write(result, root / "evaluate")
+    pipeline = Pipeline(root, SMOKE, progress=False)
+    pipeline.run()
+    assert pipeline.ran == ["evaluate", "report"]  # its record binds 4 CE episodes: not ours
+    doc = read_metrics(root / "evaluate")
+    assert list(doc["methods"]) == list(read_metrics(smoke_run / "evaluate")["methods"])
+    assert doc["episodes"] == SMOKE.episodes
+    report = (root / "report" / "report.md").read_text()
+    assert f"{SMOKE.episodes} evaluation episodes per method" in report
+    assert report == (smoke_run / "report" / "report.md").read_text()
+
+
+def test_a_teacher_written_behind_the_cache_is_run_again(smoke_run: Path, tmp_path: Path) -> None:
+    # what `teacher --out R/teacher8` did before the CLI refused it, through the library
+    root = copy(smoke_run, tmp_path)
+    shutil.rmtree(root / "teacher8")
+    other = SMOKE.teacher8.replace(mappo={"seed": 5})
+    teacher.train(other, root / "teacher8", progress=False)
+    assert read_artifact(root / "teacher8").files != read_artifact(smoke_run / "teacher8").files
+    pipeline = Pipeline(root, SMOKE, progress=False)
+    pipeline.run()
+    assert pipeline.ran == ["teacher8"]  # its record binds another config: not the run's
+    # trained again, it is the run's teacher once more, so what was built on it still holds
+    assert read_artifact(root / "teacher8").files == read_artifact(smoke_run / "teacher8").files

@@ -10,6 +10,7 @@ from iamappo.cli import main
 from iamappo.common.artifact import RECORD, WEIGHTS
 from iamappo.common.config import load_config
 from iamappo.common.errors import CheckpointError, ConfigError
+from iamappo.common.lock import LOCK
 from iamappo.env import FMAConfig
 from iamappo.mappo import MAPPOConfig
 from iamappo.stages import teacher
@@ -44,6 +45,7 @@ def test_teacher_artifact_round_trips_and_evaluates(tmp_path: Path) -> None:
     assert results["scripted"]["R"] > results["random"]["R"]
     assert torch.isfinite(actor.log_std).all()
     assert sorted(p.name for p in out.iterdir()) == [
+        LOCK,  # the run directory's lock (common.lock)
         RECORD,
         "checkpoints",
         "metrics.csv",

@@ -9,6 +9,9 @@ flags given (``--formation``, ``--device``, ...), then the ``section.key=value``
 from __future__ import annotations
 
 import argparse
+import csv
+import errno
+import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -16,14 +19,15 @@ from typing import Any
 
 from iamappo import __version__
 from iamappo.common.config import load_config, parse_overrides
-from iamappo.common.errors import CheckpointError, ConfigError, TrainingError
+from iamappo.common.errors import CheckpointError, ConfigError, LockError, TrainingError
 
 REMOVED_IN = "0.3"
 """The release that drops the deprecated spellings."""
 
-METHOD_NAMES = ("RAN", "CE", "AT", "LF", "IL", "IA")
-"""The six methods, in evaluation order (``iamappo.evaluation.methods.METHODS``; a test keeps
-them equal, so that ``--help`` needs no torch import)."""
+METHOD_NAMES = ("RAN", "CE", "AT", "LF", "IL", "IA", "Scripted-CE", "Scripted-IL")
+"""The six methods and the two scripted baselines, in evaluation order
+(``iamappo.evaluation.methods.METHODS``; a test keeps them equal, so that ``--help`` needs no
+torch import)."""
 PRESET_NAMES = ("smoke", "quick", "paper")
 """``iamappo.pipeline.presets.PRESETS``, fastest first."""
 FORMATIONS = (8, 4)
@@ -34,6 +38,10 @@ RULES = ("ce", "il")
 """The frozen division rules of fine-tuning (``FinetuneConfig.rule``)."""
 RENDER_EPISODES = 16
 """Seeded episodes ``render`` runs to pick the one it draws."""
+SEED_MAX = 2**32 - 1
+"""The largest ``--seed``. NumPy's ``RandomState`` and most other generators take seeds in
+[0, 2**32); the seeds derived from one (``seed + 2``, the evaluation's ``EVAL_SEED + seed``)
+stay far inside torch's 64-bit range, which 99999999999999999999 overflowed deep in the env."""
 
 EXAMPLES = """\
 examples:
@@ -95,6 +103,13 @@ def _finetune_config(args: argparse.Namespace) -> Any:
     return stage_config(FinetuneConfig, args, {"rule": args.rule, "mappo.device": args.device})
 
 
+def _outside_any_run(out: str) -> None:
+    """Refuse an ``--out`` inside a reproduce run: its stages are that run's to write."""
+    from iamappo.pipeline.reproduce import refuse_stage_of_run
+
+    refuse_stage_of_run(out)
+
+
 # ---- printing ----
 SUMMARY_KEYS = ("R", "R_ci95", "R_f", "R_a", "R_e", "collisions", "out_of_area", "formation_ok")
 """Columns of the stage evaluations' tables (means per episode over the evaluated episodes)."""
@@ -130,6 +145,7 @@ def methods_table(rows: Mapping[str, Mapping[str, Any]]) -> str:
 
 # ---- commands ----
 def _teacher(args: argparse.Namespace) -> None:
+    _outside_any_run(args.out)
     from iamappo.stages import teacher
 
     config = _teacher_config(args)
@@ -148,9 +164,15 @@ def _evaluate_teacher(args: argparse.Namespace) -> None:
 
 
 def _distill(args: argparse.Namespace) -> None:
+    _outside_any_run(args.out)
     from iamappo.stages import distill
 
     config = _distill_config(args)
+    if args.episodes and args.seed in (config.seed, config.seed + 1):  # before training
+        raise ConfigError(
+            f"--seed {args.seed}: the student is trained on the episodes of seeds {config.seed} "
+            f"and {config.seed + 1}; evaluate it on another seed"
+        )
     out = distill.train(config, args.teachers, args.out, resume=args.resume)
     print(f"student pi_s written to {out}")
     if args.episodes:
@@ -179,6 +201,7 @@ def _report_distill(
 
 
 def _imitate(args: argparse.Namespace) -> None:
+    _outside_any_run(args.out)
     from iamappo.stages import imitate
 
     config = _imitate_config(args)
@@ -194,6 +217,7 @@ def _imitate(args: argparse.Namespace) -> None:
 
 
 def _finetune(args: argparse.Namespace) -> None:
+    _outside_any_run(args.out)
     from iamappo.stages import finetune
 
     config = _finetune_config(args)
@@ -218,6 +242,93 @@ def _reproduce(args: argparse.Namespace) -> None:
     print(f"wrote {report / 'report.md'} (figures and GIF beside it)")
 
 
+def _sweep(args: argparse.Namespace) -> None:
+    from iamappo.pipeline.sweep import sweep
+
+    out = args.out or f"runs/sweep-{args.preset}"
+    where = f"the Ray cluster at {args.address}" if args.address else "a local Ray"
+    print(f"sweep: preset {args.preset}, seeds {args.seeds}, on {where}, into {out}")
+    result = sweep(
+        out,
+        args.preset,
+        args.seeds,
+        overrides=parse_overrides(args.overrides),
+        grid=args.grid,
+        address=args.address,
+        cpus_per_trial=args.cpus_per_trial,
+        device=args.device,
+    )
+    ran = len(result.ran)
+    print(f"{ran} stage(s) ran, the others were cached; {result.seconds:.0f} s")
+    for f in result.failures:
+        print(f"failed: cell {f.cell} seed {f.seed} stage {f.stage}: {f.error}", file=sys.stderr)
+    if result.aggregate is not None:
+        print(f"wrote {result.aggregate / 'aggregate.md'} (aggregate.json and figures beside it)")
+    if result.failures:
+        raise TrainingError(f"{len(result.failures)} stage(s) failed (listed above)")
+
+
+def _aggregate(args: argparse.Namespace) -> None:
+    from iamappo.evaluation.aggregate import aggregate
+
+    out = aggregate(args.sweep_dir, args.out, reps=args.reps)
+    print(f"wrote {out / 'aggregate.md'} (aggregate.json and figures beside it)")
+
+
+def _seeds(text: str) -> list[int]:
+    """argparse type of ``--seeds``: ``0-4`` or ``0,2,7``."""
+    from iamappo.pipeline.sweep import parse_seeds
+
+    try:
+        return parse_seeds(text)
+    except ConfigError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
+def _sweep_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="quick", choices=PRESET_NAMES, help="the preset per seed")
+    p.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3, 4], help="e.g. 0-4 or 0,2,7")
+    p.add_argument(
+        "--out", type=_out_dir, metavar="DIR", help="sweep directory (default: runs/sweep-PRESET)"
+    )
+    p.add_argument(
+        "--address",
+        help="an existing Ray cluster (auto, HOST:PORT or ray://...); default: start a local "
+        "Ray inside the command",
+    )
+    p.add_argument(
+        "--cpus-per-trial",
+        type=_at_least(1),
+        default=1,
+        help="CPUs (and torch threads) each stage task gets",
+    )
+    p.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="key=v1,v2",
+        help="a grid axis, e.g. mappo.actor_lr=3e-4,1e-3 (repeat for more axes)",
+    )
+    _device(p, what="every stage trains and evaluates on")
+    p.add_argument(
+        "overrides",
+        nargs="*",
+        metavar="key=value",
+        help="preset overrides for every cell: STAGE.FIELD=VALUE (e.g. distill.epochs=20), or a "
+        "field some stages have (e.g. mappo.actor_lr=3e-4)",
+    )
+
+
+def _aggregate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sweep_dir", type=_path, metavar="DIR", help="a sweep directory")
+    p.add_argument(
+        "--out", type=_out_dir, metavar="DIR", help="output directory (default: DIR/aggregate)"
+    )
+    p.add_argument(
+        "--reps", type=_at_least(100), default=5000, help="bootstrap replications (rliable)"
+    )
+
+
 def _artifacts(args: argparse.Namespace) -> Any:
     from iamappo.evaluation.methods import Artifacts
     from iamappo.evaluation.shipped import pretrained_artifacts
@@ -226,6 +337,7 @@ def _artifacts(args: argparse.Namespace) -> Any:
 
 
 def _evaluate(args: argparse.Namespace) -> None:
+    _outside_any_run(args.out)
     from iamappo.evaluation.evaluate import evaluate_methods, write
 
     result = evaluate_methods(
@@ -288,9 +400,32 @@ def _plot(args: argparse.Namespace) -> None:
     labels = args.labels or [Path(d).name for d in args.run_dirs]
     if len(labels) != len(args.run_dirs):
         raise ConfigError(f"--labels: give one label per run directory ({len(args.run_dirs)})")
+    headers = {d: _training_log(d) for d in args.run_dirs}
     columns = args.columns or CURVES[stage_of(args.run_dirs[0])]
+    for d, header in headers.items():
+        missing = [c for c in columns if c not in header]
+        if missing:
+            raise ConfigError(
+                f"{Path(d) / 'metrics.csv'} has no column(s) {missing}; it has {sorted(header)}"
+            )
     runs = dict(zip(labels, args.run_dirs, strict=True))
     print(f"wrote {plot_curves(runs, args.out, columns, window=args.window)}")
+
+
+def _training_log(run_dir: str) -> list[str]:
+    """The header of a training run's ``metrics.csv``; ConfigError for any other directory."""
+    path = Path(run_dir) / "metrics.csv"
+    fix = "plot draws the learning curves of teacher, distill, imitate and finetune run directories"
+    if not path.is_file():
+        raise ConfigError(f"{path} is missing: {run_dir} is not a training run; {fix}")
+    with path.open(newline="", encoding="utf-8", errors="replace") as f:
+        header = next(csv.reader(f), [])
+    if "step" not in header:
+        raise ConfigError(
+            f"{run_dir} is not a training run: its metrics.csv has no 'step' column (an evaluate "
+            f"directory's metrics.csv has one row per method; see its metrics.md); {fix}"
+        )
+    return header
 
 
 def _demo(args: argparse.Namespace) -> None:
@@ -396,7 +531,81 @@ def _run_dir(text: str) -> str:
             f"{text!r} looks like an override: put overrides before --teachers or after "
             "another option"
         )
+    return _path(text)
+
+
+def _seed(text: str) -> int:
+    """argparse type of a seed: an integer in 0..:data:`SEED_MAX`."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer seed in 0..{SEED_MAX}")
+    return value
+
+
+def _path(text: str) -> str:
+    """argparse type of any path: refused unless it is UTF-8.
+
+    A name that is not UTF-8 reaches Python as a str with lone surrogates; TensorBoard, the
+    records and the printed messages cannot encode it, so it is refused here, before any work,
+    rather than half-way through a run.
+    """
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise argparse.ArgumentTypeError(
+            f"{text!a} is not UTF-8 (the logs and records need UTF-8 paths): rename it or "
+            "choose another path"
+        ) from None
     return text
+
+
+def _under_a_file(path: Path) -> Path | None:
+    """The nearest existing ancestor of ``path`` if it is not a directory, else None."""
+    for parent in path.parents:
+        if parent.exists():
+            return None if parent.is_dir() else parent
+    return None
+
+
+def _out_dir(text: str) -> str:
+    """argparse type of an output directory: not a file, nor under one."""
+    path = Path(_path(text))
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a file, not a directory: choose another")
+    blocked = _under_a_file(path)
+    if blocked is not None:
+        raise argparse.ArgumentTypeError(f"{text} is under {blocked}, a file: choose another")
+    return text
+
+
+def _out_file(suffixes: Callable[[], Sequence[str]], what: str) -> Callable[[str], str]:
+    """argparse type of an output file of one of ``suffixes()``: not a directory, nor under a
+    file."""
+
+    def out(text: str) -> str:
+        path = Path(_path(text))
+        if path.is_dir():
+            raise argparse.ArgumentTypeError(f"{text} is a directory: give a {what} file name")
+        allowed = suffixes()
+        if path.suffix.lower() not in allowed:
+            raise argparse.ArgumentTypeError(
+                f"{text}: a {what} file name ends in {' or '.join(map(repr, allowed))}"
+            )
+        blocked = _under_a_file(path)
+        if blocked is not None:
+            raise argparse.ArgumentTypeError(f"{text} is under {blocked}, a file: choose another")
+        return text
+
+    return out
+
+
+def _figure_suffixes() -> list[str]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    return [f".{kind}" for kind in FigureCanvasAgg.get_supported_filetypes()]
 
 
 class _Commands:
@@ -423,7 +632,17 @@ class _Commands:
             shown = {"help": help} if used == name else {}
             p = self.sub.add_parser(used, description=help, formatter_class=_Help, **shown)
             p.set_defaults(func=func, parser=p, used=used, name=name, renamed=[], needs=[])
+            _debug(p, default=argparse.SUPPRESS)  # given after the command, it still counts
             arguments(p)
+
+
+def _debug(p: argparse.ArgumentParser, default: Any = False) -> None:
+    p.add_argument(
+        "--debug",
+        action="store_true",
+        default=default,
+        help="on an error, raise it with its traceback instead of printing one line",
+    )
 
 
 def _renamed(p: argparse.ArgumentParser, old: str, new: str, dest: str, **kwargs: Any) -> None:
@@ -449,7 +668,7 @@ def _needed(p: argparse.ArgumentParser, flag: str, **kwargs: Any) -> None:
 def _overrides(
     p: argparse.ArgumentParser, what: str, example: str, metavar: str = "section.key=value"
 ) -> None:
-    p.add_argument("--config", metavar="FILE", help=f"YAML file of {what} fields")
+    p.add_argument("--config", type=_path, metavar="FILE", help=f"YAML file of {what} fields")
     p.add_argument(
         "overrides",
         nargs="*",
@@ -474,11 +693,13 @@ def _device(
 def _evaluation(p: argparse.ArgumentParser, minimum: int, after: bool = False) -> None:
     what = "evaluation episodes afterwards (0: none)" if after else "evaluation episodes"
     p.add_argument("--episodes", type=_at_least(minimum), default=600, metavar="N", help=what)
-    p.add_argument("--seed", type=int, default=12345, help="seed of the evaluation episodes")
+    p.add_argument("--seed", type=_seed, default=12345, help="seed of the evaluation episodes")
 
 
 def _stage(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, metavar="DIR", help="run directory of this stage")
+    p.add_argument(
+        "--out", type=_out_dir, required=True, metavar="DIR", help="run directory of this stage"
+    )
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
 
 
@@ -502,8 +723,8 @@ def _teacher_args(p: argparse.ArgumentParser) -> None:
 
 
 def _evaluate_teacher_args(p: argparse.ArgumentParser) -> None:
-    _needed(p, "--run", metavar="DIR", help="the teacher's run directory")
-    _renamed(p, "RUN", "--run", "run")
+    _needed(p, "--run", type=_path, metavar="DIR", help="the teacher's run directory")
+    _renamed(p, "RUN", "--run", "run", type=_path)
     _evaluation(p, 1)
     _device(p)
 
@@ -524,8 +745,8 @@ def _distill_args(p: argparse.ArgumentParser) -> None:
 
 
 def _evaluate_distill_args(p: argparse.ArgumentParser) -> None:
-    _needed(p, "--run", metavar="DIR", help="the distill run directory")
-    _renamed(p, "RUN", "--run", "run")
+    _needed(p, "--run", type=_path, metavar="DIR", help="the distill run directory")
+    _renamed(p, "RUN", "--run", "run", type=_path)
     p.add_argument(
         "--teachers",
         nargs="+",
@@ -539,8 +760,10 @@ def _evaluate_distill_args(p: argparse.ArgumentParser) -> None:
 
 
 def _imitate_args(p: argparse.ArgumentParser) -> None:
-    _needed(p, "--distill", metavar="DIR", help="the distill run directory (its pi_s acts)")
-    _renamed(p, "--student", "--distill", "distill")
+    _needed(
+        p, "--distill", type=_path, metavar="DIR", help="the distill run directory (its pi_s acts)"
+    )
+    _renamed(p, "--student", "--distill", "distill", type=_path)
     _stage(p)
     _evaluation(p, 0, after=True)
     _device(p, trains=True)
@@ -556,12 +779,21 @@ def _finetune_args(p: argparse.ArgumentParser) -> None:
         "pi_f (IA-MAPPO)",
     )
     _renamed(p, "--division", "--rule", "rule", choices=RULES)
-    _needed(p, "--distill", metavar="DIR", help="the distill run directory (pi_s to fine-tune)")
-    _renamed(p, "--student", "--distill", "distill")
-    p.add_argument(
-        "--imitate", metavar="DIR", help="the imitate run directory (pi_f; needed by --rule il)"
+    _needed(
+        p,
+        "--distill",
+        type=_path,
+        metavar="DIR",
+        help="the distill run directory (pi_s to fine-tune)",
     )
-    _renamed(p, "--division-dir", "--imitate", "imitate")
+    _renamed(p, "--student", "--distill", "distill", type=_path)
+    p.add_argument(
+        "--imitate",
+        type=_path,
+        metavar="DIR",
+        help="the imitate run directory (pi_f; needed by --rule il)",
+    )
+    _renamed(p, "--division-dir", "--imitate", "imitate", type=_path)
     _stage(p)
     _device(p, trains=True)
     _overrides(p, "FinetuneConfig (reward, w_at, section mappo)", "mappo.total_env_steps=40000")
@@ -576,16 +808,22 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
         "or paper (the budgets of docs/results.md)",
     )
     p.add_argument(
-        "--out", metavar="DIR", help="run directory (default: runs/PRESET, or runs/PRESET-seedS)"
+        "--out",
+        type=_out_dir,
+        metavar="DIR",
+        help="run directory (default: runs/PRESET, or runs/PRESET-seedS)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of every stage")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of every stage")
     _device(p, what="every stage trains and evaluates on")
 
 
 def _pretrained_or_run(p: argparse.ArgumentParser) -> None:
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument(
-        "--run", metavar="DIR", help="a reproduce run directory (one directory per stage)"
+        "--run",
+        type=_path,
+        metavar="DIR",
+        help="a reproduce run directory (one directory per stage)",
     )
     source.add_argument(
         "--pretrained", action="store_true", help="the policies shipped in the package"
@@ -600,11 +838,12 @@ def _evaluate_args(p: argparse.ArgumentParser) -> None:
         type=_method,
         default=list(METHOD_NAMES),
         metavar="METHOD",
-        help=f"methods, any case (default: all six, {' '.join(METHOD_NAMES)})",
+        help=f"methods, any case (default: all, {' '.join(METHOD_NAMES)})",
     )
     _evaluation(p, 2)  # a 95 % CI needs two episodes
     p.add_argument(
         "--out",
+        type=_out_dir,
         default="runs/evaluate",
         metavar="DIR",
         help="directory for metrics.json/.csv/.md",
@@ -620,8 +859,14 @@ def _render_args(p: argparse.ArgumentParser) -> None:
         required=True,
         help=f"the method to draw, any case: {', '.join(METHOD_NAMES)}",
     )
-    p.add_argument("--out", required=True, metavar="FILE", help="GIF file")
-    p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
+    p.add_argument(
+        "--out",
+        type=_out_file(lambda: [".gif"], "GIF"),
+        required=True,
+        metavar="FILE",
+        help="GIF file",
+    )
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the episodes")
     p.add_argument(
         "--env",
         type=_pick,
@@ -634,8 +879,14 @@ def _render_args(p: argparse.ArgumentParser) -> None:
 
 
 def _plot_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run_dirs", nargs="+", help="run directories of one stage")
-    p.add_argument("--out", required=True, metavar="FILE", help="PNG file")
+    p.add_argument("run_dirs", nargs="+", type=_path, help="run directories of one stage")
+    p.add_argument(
+        "--out",
+        type=_out_file(_figure_suffixes, "figure"),
+        required=True,
+        metavar="FILE",
+        help="PNG file (or another format matplotlib writes: .pdf, .svg, ...)",
+    )
     p.add_argument("--columns", nargs="+", help="metrics.csv columns (default: by stage)")
     p.add_argument("--labels", nargs="+", help="legend label per run (default: dir names)")
     p.add_argument("--window", type=_at_least(1), default=10, help="trailing-mean window (rows)")
@@ -644,7 +895,9 @@ def _plot_args(p: argparse.ArgumentParser) -> None:
 def _env_args(episodes: int, out: bool) -> Callable[[argparse.ArgumentParser], None]:
     def arguments(p: argparse.ArgumentParser) -> None:
         if out:
-            p.add_argument("--out", default="runs/demo", metavar="DIR", help="output directory")
+            p.add_argument(
+                "--out", type=_out_dir, default="runs/demo", metavar="DIR", help="output directory"
+            )
         p.add_argument(
             "--episodes",
             type=_at_least(1),
@@ -652,7 +905,7 @@ def _env_args(episodes: int, out: bool) -> Callable[[argparse.ArgumentParser], N
             metavar="N",
             help="episodes run in parallel",
         )
-        p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
+        p.add_argument("--seed", type=_seed, default=0, help="seed of the episodes")
         _overrides(p, "FMAConfig", "episode_length=100 (or env.episode_length=100)", "key=value")
 
     return arguments
@@ -667,6 +920,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EXAMPLES,
     )
     parser.add_argument("--version", action="version", version=f"iamappo {__version__}")
+    _debug(parser)
     commands = _Commands(parser)
     add = commands.add
     add(
@@ -674,6 +928,18 @@ def build_parser() -> argparse.ArgumentParser:
         "every stage, cached and resumable, then report.md",
         _reproduce,
         _reproduce_args,
+    )
+    add(
+        "sweep",
+        "one reproduce pipeline per seed (and grid cell) on Ray, then the aggregate",
+        _sweep,
+        _sweep_args,
+    )
+    add(
+        "aggregate",
+        "results over the seeds of a sweep: IQM, bootstrap CIs, P(X > Y), verdicts",
+        _aggregate,
+        _aggregate_args,
     )
     add(
         "teacher",
@@ -754,28 +1020,97 @@ def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def _fail(kind: str, err: Exception) -> None:
+def _fail(kind: str, err: Exception | str) -> None:
     print(f"iamappo: {kind}: {' '.join(str(err).split())}", file=sys.stderr)
+
+
+def mount_point(path: str | Path) -> Path:
+    """The mount point of the file system that holds ``path`` (or would hold it)."""
+    at = Path(os.path.abspath(path))
+    while not at.exists() and at != at.parent:
+        at = at.parent
+    while not os.path.ismount(at) and at != at.parent:
+        at = at.parent
+    return at
+
+
+def device_of(mount: Path) -> str:
+    """The device mounted at ``mount`` (``/dev/sda1``, ``overlay``, ...) from /proc/self/mounts
+    where there is one, else its device number ``major:minor``."""
+    try:
+        with open("/proc/self/mounts", encoding="utf-8", errors="replace") as f:
+            entries = [line.split() for line in f]
+    except OSError:
+        entries = []
+    found = None
+    for entry in entries:  # spaces and the like in a mount point are octal escapes there
+        if len(entry) >= 2 and _unescape_mount(entry[1]) == str(mount):
+            found = entry[0]  # the last entry mounted there is the one in use
+    if found is not None:
+        return found
+    st_dev = os.stat(mount).st_dev
+    return f"device {os.major(st_dev)}:{os.minor(st_dev)}"
+
+
+def _unescape_mount(text: str) -> str:
+    for code, char in (("\\040", " "), ("\\011", "\t"), ("\\012", "\n"), ("\\134", "\\")):
+        text = text.replace(code, char)
+    return text
+
+
+def disk_error(err: OSError, args: argparse.Namespace) -> str:
+    """One line for an OSError: the path (the error's, else ``--out``), the problem and the fix;
+    a full or read-only disk is named by its device and mount point."""
+    path = str(err.filename or getattr(args, "out", None) or os.getcwd())
+    if err.errno in (errno.ENOSPC, errno.EDQUOT):
+        mount = mount_point(path)
+        return (
+            f"no space left on {device_of(mount)} (mounted at {mount}) writing {path}: free "
+            "space there (or choose --out on another disk) and run the same command again, "
+            "with --resume for a stage command (reproduce resumes by itself); the stages that "
+            "finished are intact (every file is written whole or not at all, its record last)"
+        )
+    if err.errno == errno.EROFS:
+        mount = mount_point(path)
+        return (
+            f"cannot write {path}: {device_of(mount)} (mounted at {mount}) is a read-only file "
+            "system; choose --out on a writable disk"
+        )
+    if err.errno in (errno.EACCES, errno.EPERM):
+        return (
+            f"permission denied on {path}: choose paths (--out) you may read and write, or "
+            "change their permissions"
+        )
+    return f"{path}: {err.strerror or err}"
+
+
+USER_ERRORS: tuple[tuple[type[Exception], str, int], ...] = (
+    (ConfigError, "configuration error", 2),
+    (CheckpointError, "checkpoint error", 2),
+    (LockError, "run directory in use", 2),
+    (TrainingError, "training stopped", 1),
+    (OSError, "file error", 2),  # a disk problem: full, read-only, not permitted, ...
+)
+"""The errors :func:`main` prints as one line: (type, what the line calls it, exit status)."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; returns the exit status (0: done or help shown; 2: a usage error, a bad
-    configuration or artifact; 1: training stopped), each error as one line on stderr."""
+    configuration or artifact, a directory in use, a file that cannot be read or written; 1:
+    training stopped), each error as one line on stderr, or raised with its traceback under
+    ``--debug``."""
     try:
         args = parse(argv)
     except SystemExit as stop:  # argparse exits after --help, --version and usage errors
         return stop.code if isinstance(stop.code, int) else 0
     try:
         args.func(args)
-    except ConfigError as err:
-        _fail("configuration error", err)
-        return 2
-    except CheckpointError as err:
-        _fail("checkpoint error", err)
-        return 2
-    except TrainingError as err:
-        _fail("training stopped", err)
-        return 1
+    except tuple(kind for kind, _, _ in USER_ERRORS) as err:
+        if args.debug:
+            raise
+        what, status = next((w, s) for kind, w, s in USER_ERRORS if isinstance(err, kind))
+        _fail(what, disk_error(err, args) if isinstance(err, OSError) else err)
+        return status
     return 0
 
 
