@@ -186,6 +186,8 @@ def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
         "LF": LeaderFollowerRule,
         "IL": LearnedRule,
         "IA": LearnedRule,
+        "Scripted-CE": CentralRule,
+        "Scripted-IL": LearnedRule,
     }
     assert list(METHODS) == list(kinds)
     env = FMAEnv(ENV, num_envs=3, seed=0)

@@ -63,6 +63,8 @@ PAPERLIKE = {
     "LF": summary(-830, 11.38, 11.2),
     "IL": summary(-850, 4.7),
     "IA": summary(-870, 4.8),
+    "Scripted-CE": summary(-900, 14.6, 14.4),
+    "Scripted-IL": summary(-1900, 4.6),
 }
 
 
@@ -73,7 +75,7 @@ def verdicts(methods, r_at=None) -> dict[str, bool | None]:
 def test_claims_hold_on_a_paperlike_outcome() -> None:
     got = verdicts(PAPERLIKE, {"CE": (-150.0, -100.0), "IL": (-60.0, -40.0)})
     assert all(got.values()), got
-    assert len(got) == 8
+    assert len(got) == 12
 
 
 def test_each_claim_can_fail() -> None:
@@ -82,6 +84,7 @@ def test_each_claim_can_fail() -> None:
     bad["IL"] = summary(-700, 9.0)  # beats CE; over half of LF's 11.38
     bad["IA"] = summary(-881, 4.8)  # 10.1 % more penalty than CE
     bad["AT"] = summary(-801, 14.6, 14.4)
+    bad["Scripted-CE"] = summary(-19, 14.6, 14.4)  # 53 lines of control beat CE and AT
     got = verdicts(bad, {"CE": (-100.0, -150.0)})
     assert got["RAN-MAPPO is the worst on average R(t)"] is False
     assert got["CE-MAPPO beats IL-MAPPO"] is False
@@ -90,6 +93,10 @@ def test_each_claim_can_fail() -> None:
     assert got["IL-MAPPO communication well under half of CE and LF"] is False
     assert got["IA-MAPPO communication well under half of CE and LF"] is True
     assert got["R_at improves during fine-tuning under CE (Fig. 4b)"] is False
+    pays = "Learning pays: {} beats the scripted controller under the {}"
+    assert got[pays.format("CE", "central rule")] is False
+    assert got[pays.format("AT", "central rule")] is False
+    assert got[pays.format("IA", "same pi_f")] is True  # -881 against Scripted-IL's -1900
     # exactly at 10 %: still within
     edge = dict(PAPERLIKE, IA=summary(-880, 4.8))
     assert verdicts(edge)["IA-MAPPO within 10 % of CE-MAPPO"] is True

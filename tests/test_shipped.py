@@ -16,7 +16,16 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 def test_every_method_runs_on_the_shipped_policies() -> None:
     result = evaluate_methods(pretrained_artifacts(), episodes=4, seed=5)
-    assert list(result.methods) == ["RAN", "CE", "AT", "LF", "IL", "IA"]
+    assert list(result.methods) == [
+        "RAN",
+        "CE",
+        "AT",
+        "LF",
+        "IL",
+        "IA",
+        "Scripted-CE",
+        "Scripted-IL",
+    ]
     assert result.env.episode_length == 200  # the paper preset's task
 
 

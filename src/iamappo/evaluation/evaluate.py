@@ -29,6 +29,7 @@ import torch
 from iamappo.common.artifact import read_artifact, write_artifact
 from iamappo.common.config import is_int, is_number
 from iamappo.common.errors import CheckpointError, ConfigError
+from iamappo.common.lock import hold
 from iamappo.common.stats import mean_ci95
 from iamappo.env.config import FMAConfig
 from iamappo.env.core import EVENTS, TERMS
@@ -214,10 +215,12 @@ def artifact_identities(artifacts: Artifacts) -> dict[str, dict[str, Any] | None
 def write(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:
     """Write ``metrics.json``, ``metrics.csv``, ``metrics.md`` and the stage's record into
     ``out_dir``, each atomically; return the metrics files' paths by suffix. The document is
-    validated before anything is written."""
+    validated before anything is written. Takes the lock of ``out_dir`` first, until the process
+    exits (LockError if another process writes there)."""
     doc = result.to_dict()
     validate_metrics(doc)
     texts = (json.dumps(doc, indent=2) + "\n", metrics_csv(doc), metrics_markdown(doc))
+    hold(out_dir)
     write_artifact(
         out_dir,
         stage=STAGE,

@@ -9,6 +9,12 @@ pi_s, distilled (stage ``distill``) or fine-tuned (stage ``finetune`` under CE o
     LF   leader-follower pi_f*'  + distilled pi_s
     IL   imitated pi_f           + distilled pi_s
     IA   imitated pi_f           + pi_s fine-tuned under IL
+
+and the two baselines a learned method must beat, the scripted controller of
+:mod:`iamappo.env.heuristic` acting under the same division rules:
+
+    Scripted-CE  central rule pi_f*  + the scripted controller
+    Scripted-IL  imitated pi_f       + the scripted controller
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import dataclasses
 from pathlib import Path
 
 from iamappo.common.errors import ConfigError
-from iamappo.hierarchy.rollout import Policy, actor_policy
+from iamappo.hierarchy.rollout import Policy, actor_policy, heuristic_policy
 from iamappo.hierarchy.rules import DivisionRule, LearnedRule, make_rule
 from iamappo.stages import distill, finetune, imitate
 
@@ -28,8 +34,8 @@ class Method:
 
     name: str
     rule: str  # the division rule: "ran", "ce", "lf" or "il" (pi_f)
-    policy: str  # the pi_s it acts with: the artifact "distill", "finetune_ce" or "finetune_il"
-    paper_row: str  # its row in the paper's Table III
+    policy: str  # what acts: "scripted", or the pi_s artifact "distill", "finetune_ce", ...
+    paper_row: str  # its row in the paper's Table III ("-": none)
 
 
 METHODS: dict[str, Method] = {
@@ -41,8 +47,13 @@ METHODS: dict[str, Method] = {
         Method("LF", "lf", "distill", "LF-MAPPO"),
         Method("IL", "il", "distill", "IL-MAPPO"),
         Method("IA", "il", "finetune_il", "IA-MAPPO"),
+        Method("Scripted-CE", "ce", "scripted", "-"),
+        Method("Scripted-IL", "il", "scripted", "-"),
     )
 }
+PAPER_METHODS = ("RAN", "CE", "AT", "LF", "IL", "IA")
+"""The six methods of the paper's Table I; the other :data:`METHODS` are baselines."""
+_BY_KEY = {name.upper(): name for name in METHODS}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,9 +80,9 @@ class Artifacts:
 def method(name: str) -> Method:
     """The method called ``name`` (case-insensitive; ``IA-MAPPO`` works too)."""
     key = name.upper().removesuffix("-MAPPO")
-    if key not in METHODS:
+    if key not in _BY_KEY:
         raise ConfigError(f"method {name!r}: expected one of {list(METHODS)}")
-    return METHODS[key]
+    return METHODS[_BY_KEY[key]]
 
 
 def build(name: str, artifacts: Artifacts, device: str = "cpu") -> tuple[DivisionRule, Policy]:
@@ -81,7 +92,9 @@ def build(name: str, artifacts: Artifacts, device: str = "cpu") -> tuple[Divisio
     Upstream links are checked: pi_f against the student, fine-tuned policies against both.
     """
     m = method(name)
-    needed = [m.policy] + (["imitate"] if m.rule == "il" else [])
+    needed = ([] if m.policy == "scripted" else [m.policy]) + (
+        ["imitate"] if m.rule == "il" else []
+    )
     for field in needed:
         if getattr(artifacts, field) is None:
             raise ConfigError(f"method {m.name} needs the {field} artifact (Artifacts.{field})")
@@ -90,6 +103,8 @@ def build(name: str, artifacts: Artifacts, device: str = "cpu") -> tuple[Divisio
         rule: DivisionRule = LearnedRule(pi_f)
     else:
         rule = make_rule(m.rule)
+    if m.policy == "scripted":
+        return rule, heuristic_policy
     if m.policy == "distill":
         actor, _ = distill.load(artifacts.distill, device=device)
     else:

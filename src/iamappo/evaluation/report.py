@@ -17,10 +17,11 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from iamappo.common.artifact import read_artifact, write_artifact
+from iamappo.common.lock import hold
 from iamappo.common.runlog import read_csv
 from iamappo.env.core import EVENTS, TERMS
 from iamappo.evaluation.evaluate import read_metrics
-from iamappo.evaluation.methods import METHODS, Artifacts
+from iamappo.evaluation.methods import METHODS, PAPER_METHODS, Artifacts
 from iamappo.evaluation.plots import CURVES, plot_curves, stage_of
 from iamappo.evaluation.render import render_method
 from iamappo.hierarchy.comm import BITS_PER_KB, PAPER_TABLE_III, Bits, table_iii
@@ -30,6 +31,62 @@ Summary = Mapping[str, float]
 PAPER_SHARES = {"IL": (0.341, 0.440), "IA": (0.392, 0.506)}
 """The paper's IL/IA communication as fractions of CE's and LF's (its section IV-A). The claim
 "well under half" is checked strictly; the paper's own IA is 50.6 % of LF."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PairClaim:
+    """A claim that compares method ``a`` with method ``b`` on R per episode (higher is better).
+
+    ``relation``: ``better`` (a > b), ``at_least`` (a >= b) or ``within_10`` (a's penalty at
+    most 1.1 times b's: a >= 1.1 b, R being <= 0).
+    """
+
+    text: str
+    a: str
+    b: str
+    relation: str
+
+    def margin(self) -> float:
+        """The factor b's scores are scaled by before comparing (1.1 for ``within_10``)."""
+        return 1.1 if self.relation == "within_10" else 1.0
+
+    def holds_for(self, a: float, b: float) -> bool:
+        """The claim on two numbers (one seed's, or two aggregates)."""
+        b = self.margin() * b
+        return bool(a > b if self.relation == "better" else a >= b)
+
+
+RAN_WORST = "RAN-MAPPO is the worst on average R(t)"
+PAIR_CLAIMS = (
+    PairClaim("CE-MAPPO beats IL-MAPPO", "CE", "IL", "better"),
+    PairClaim("AT-MAPPO >= CE-MAPPO", "AT", "CE", "at_least"),
+    PairClaim("IA-MAPPO within 10 % of CE-MAPPO", "IA", "CE", "within_10"),
+    PairClaim(
+        "Learning pays: CE beats the scripted controller under the central rule",
+        "CE",
+        "Scripted-CE",
+        "better",
+    ),
+    PairClaim(
+        "Learning pays: AT beats the scripted controller under the central rule",
+        "AT",
+        "Scripted-CE",
+        "better",
+    ),
+    PairClaim(
+        "Learning pays: IL beats the scripted controller under the same pi_f",
+        "IL",
+        "Scripted-IL",
+        "better",
+    ),
+    PairClaim(
+        "Learning pays: IA beats the scripted controller under the same pi_f",
+        "IA",
+        "Scripted-IL",
+        "better",
+    ),
+)
+"""The paper's claims (and the learning-pays claims) that compare two methods."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,23 +123,19 @@ def check_claims(
         return ", ".join(f"{n} {r(n):.1f}" for n in names if r(n) is not None)
 
     claims = []
-    present = [n for n in METHODS if n in methods]
+    present = [n for n in PAPER_METHODS if n in methods]
     worst = min(present, key=lambda n: methods[n]["R_per_episode"]) if present else None
     claims.append(
         Claim(
-            "RAN-MAPPO is the worst on average R(t)",
+            RAN_WORST,
             None if "RAN" not in methods else worst == "RAN",
             ", ".join(f"{n} {methods[n]['R_per_episode']:.1f}" for n in present),
         )
     )
-    pairs = (
-        ("CE-MAPPO beats IL-MAPPO", ("CE", "IL"), lambda a, b: a > b),
-        ("AT-MAPPO >= CE-MAPPO", ("AT", "CE"), lambda a, b: a >= b),
-        ("IA-MAPPO within 10 % of CE-MAPPO", ("IA", "CE"), lambda a, b: -a <= 1.1 * -b),
-    )
-    for text, (a, b), test in pairs:
-        ok = None if r(a) is None or r(b) is None else bool(test(r(a), r(b)))
-        claims.append(Claim(text, ok, fmt(a, b)))
+    for pair in PAIR_CLAIMS:
+        a, b = pair.a, pair.b
+        ok = None if r(a) is None or r(b) is None else pair.holds_for(r(a), r(b))
+        claims.append(Claim(pair.text, ok, fmt(a, b)))
     for name in ("IL", "IA"):
         if name in methods and "CE" in methods and "LF" in methods:
             ce, lf = methods["CE"]["comm_overall_kB"], methods["LF"]["comm_overall_kB"]
@@ -189,11 +242,12 @@ def write_report(
 
     Reads ``root/evaluate`` (metrics, checked against its record), the ``metrics.csv`` of every
     training stage, and renders an IA-MAPPO episode; writes everything into ``out_dir`` with the
-    stage's record last. ``config`` is :func:`report_config`'s.
+    stage's record last. ``config`` is :func:`report_config`'s. Takes the lock of ``out_dir``
+    first, until the process exits (LockError if another process writes there).
     """
     root, out = Path(root), Path(out_dir)
+    hold(out)
     doc = read_metrics(root / "evaluate")
-    out.mkdir(parents=True, exist_ok=True)
     methods = doc["methods"]
     r_at = {
         "CE": r_at_trend(root / "finetune_ce" / "metrics.csv"),

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
+from typing import Any
 
+from iamappo.common.config import apply_overrides
 from iamappo.common.errors import ConfigError
 from iamappo.env.config import FMAConfig
 from iamappo.mappo.config import MAPPOConfig
@@ -66,6 +69,41 @@ class Preset:
             finetune_il=self.finetune_il.replace(mappo=mappo),
         )
 
+    def override(self, overrides: Mapping[str, Any]) -> Preset:
+        """The preset with ``section.key=value`` overrides applied (values already parsed).
+
+        A key that starts with a stage (``teacher8.mappo.total_env_steps``, ``distill.epochs``)
+        changes that stage; any other key (``mappo.actor_lr``, ``env.episode_length``,
+        ``seed``) changes every stage whose config has it, and must fit at least one. The key
+        ``episodes`` sets the evaluation episodes.
+        """
+        changed = self
+        for key, value in overrides.items():
+            head, _, rest = key.partition(".")
+            if key == "episodes":
+                changed = dataclasses.replace(changed, episodes=value)
+                continue
+            targets = [head] if head in STAGES[:-2] and rest else list(STAGES[:-2])
+            path = rest if head in STAGES[:-2] and rest else key
+            hits = 0
+            for stage in targets:
+                config = getattr(changed, stage)
+                try:
+                    data = apply_overrides(type(config), config.to_dict(), {path: value})
+                except ConfigError:
+                    if len(targets) == 1:
+                        raise
+                    continue
+                changed = dataclasses.replace(changed, **{stage: type(config).from_dict(data)})
+                hits += 1
+            if hits == 0:
+                raise ConfigError(
+                    f"override {key!r} fits no stage of preset {self.name!r}; write "
+                    f"STAGE.FIELD=VALUE with STAGE one of {list(STAGES[:-2])}, or a field "
+                    "some stage has (e.g. mappo.actor_lr, env.episode_length, epochs)"
+                )
+        return changed
+
     def eta_minutes(self) -> float:
         """The preset's rough wall time in minutes on 2 CPU cores."""
         return math.fsum(self.seconds.values()) / 60
@@ -111,6 +149,18 @@ STAGES = (
     "report",
 )
 """The pipeline's stage directories, in the order they run."""
+
+UPSTREAM: dict[str, tuple[str, ...]] = {
+    "teacher8": (),
+    "teacher4": (),
+    "distill": ("teacher8", "teacher4"),
+    "imitate": ("distill",),
+    "finetune_ce": ("distill",),
+    "finetune_il": ("distill", "imitate"),
+    "evaluate": ("distill", "imitate", "finetune_ce", "finetune_il"),
+    "report": ("evaluate",),
+}
+"""The stage directories each stage reads: what must be finished before it starts."""
 
 _SMOKE_TEACHER = MAPPOConfig(
     total_env_steps=2_000, num_envs=16, rollout_steps=10, update_epochs=2, hidden_sizes=(16, 16)

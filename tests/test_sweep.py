@@ -1,0 +1,150 @@
+"""Seeds on Ray: the smoke preset over two seeds, resumed, on a started cluster, and killed."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("ray")
+pytest.importorskip("rliable")
+
+from iamappo.common.artifact import WEIGHTS, read_artifact
+from iamappo.common.errors import ConfigError
+from iamappo.pipeline.presets import STAGES
+from iamappo.pipeline.reproduce import reproduce
+from iamappo.pipeline.sweep import grid_cells, parse_seeds, sweep
+
+TRAINED = [s for s in STAGES if s not in ("evaluate", "report")]
+
+
+def weights(run: Path) -> dict[str, str]:
+    return {s: read_artifact(run / s).files[WEIGHTS] for s in TRAINED}
+
+
+def ray_processes() -> list[str]:
+    out = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if "raylet" in line or "gcs_server" in line]
+
+
+@pytest.fixture(scope="module")
+def smoke_sweep(tmp_path_factory: pytest.TempPathFactory):
+    root = tmp_path_factory.mktemp("sweep") / "s"
+    result = sweep(root, "smoke", [0, 1], cpus_per_trial=1, progress=False)
+    return root, result
+
+
+def test_parse_seeds_and_grids() -> None:
+    assert parse_seeds("0-4") == [0, 1, 2, 3, 4]
+    assert parse_seeds("3,0-1") == [3, 0, 1]
+    for bad in ("", "a", "2-x", "1,1", "-1"):
+        with pytest.raises(ConfigError, match="--seeds"):
+            parse_seeds(bad)
+    (default,) = grid_cells([])
+    assert default.name == "default" and default.dir == "." and default.overrides == {}
+    cells = grid_cells(["mappo.actor_lr=3e-4,1e-3", "distill.epochs=2,3"])
+    assert len(cells) == 4
+    assert cells[0].overrides == {"mappo.actor_lr": 3e-4, "distill.epochs": 2}
+    assert cells[3].name == "mappo.actor_lr=1e-3,distill.epochs=3"
+    with pytest.raises(ConfigError, match="--grid"):
+        grid_cells(["mappo.actor_lr"])
+
+
+def test_a_sweep_runs_every_stage_of_every_seed_and_aggregates(smoke_sweep) -> None:
+    root, result = smoke_sweep
+    assert result.failures == []
+    assert sorted(result.ran) == sorted(("default", s, stage) for s in (0, 1) for stage in STAGES)
+    for seed in (0, 1):
+        for stage in STAGES:
+            read_artifact(root / f"seed-{seed}" / stage)  # every file sha256-checked
+    doc = json.loads((result.aggregate / "aggregate.json").read_text())
+    assert doc["cells"]["default"]["seeds"] == [0, 1]
+    assert (result.aggregate / "aggregate.md").read_text().startswith("# Results over seeds")
+    spec = json.loads((root / "sweep.json").read_text())
+    assert spec["preset"] == "smoke" and spec["seeds"] == [0, 1]
+    assert ray_processes() == []  # the local Ray it started is gone
+
+
+def test_a_sweep_stage_is_the_reproduce_stage(smoke_sweep, tmp_path: Path) -> None:
+    """Each Ray task runs on the CPU Ray gave it (one thread), so a one-thread reproduce of the
+    same seed gives the same weights."""
+    root, _ = smoke_sweep
+    torch.set_num_threads(1)
+    reproduce(tmp_path / "one", "smoke", seed=1, progress=False)
+    assert weights(root / "seed-1") == weights(tmp_path / "one")
+    assert weights(root / "seed-0") != weights(root / "seed-1")
+
+
+def test_a_second_sweep_reruns_nothing(smoke_sweep) -> None:
+    root, _ = smoke_sweep
+    again = sweep(root, "smoke", [0, 1], cpus_per_trial=1, progress=False)
+    assert again.ran == [] and again.failures == []
+    with pytest.raises(ConfigError, match="holds another sweep"):
+        sweep(root, "smoke", [0, 1, 2], progress=False)
+
+
+@pytest.mark.slow
+def test_a_failing_stage_is_reported_while_the_other_seeds_finish(
+    smoke_sweep, tmp_path: Path
+) -> None:
+    root, _ = smoke_sweep
+    broken = tmp_path / "b"
+    shutil.copytree(root, broken)
+    shutil.rmtree(broken / "seed-1" / "imitate")
+    (broken / "seed-1" / "imitate").write_text("not a directory")  # seed 1's imitate fails
+    result = sweep(broken, "smoke", [0, 1], cpus_per_trial=1, progress=False)
+    failed = {f.stage: f.error for f in result.failures}
+    assert {f.seed for f in result.failures} == {1}
+    assert set(failed) == {"imitate", "finetune_il", "evaluate", "report"}
+    assert "imitate" in failed["imitate"] or "directory" in failed["imitate"].lower()
+    assert failed["finetune_il"] == "skipped: upstream imitate failed"
+    assert read_artifact(broken / "seed-1" / "finetune_ce").stage == "finetune"  # not downstream
+    assert result.aggregate is None  # one seed finished: nothing to aggregate over
+
+
+@pytest.mark.slow
+def test_the_same_sweep_on_a_started_cluster(tmp_path: Path) -> None:
+    port = 6390 + os.getpid() % 500
+    env = {**os.environ, "RAY_ADDRESS": ""}
+    temp = Path("/tmp") / f"ray-{os.getpid()}"  # a unix socket path must stay short
+    start = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head"]
+    start += [f"--port={port}", "--num-cpus=2", "--node-ip-address=127.0.0.1"]
+    start += ["--include-dashboard=false", f"--temp-dir={temp}"]
+    subprocess.run(start, check=True, env=env, capture_output=True)
+    try:
+        result = sweep(tmp_path / "c", "smoke", [0, 1], address=f"127.0.0.1:{port}", progress=False)
+        assert result.failures == [] and len(result.ran) == 2 * len(STAGES)
+    finally:
+        stop = [sys.executable, "-m", "ray.scripts.scripts", "stop", "--force"]
+        subprocess.run(stop, env=env, capture_output=True)
+        shutil.rmtree(temp, ignore_errors=True)
+    assert ray_processes() == []
+
+
+@pytest.mark.slow
+def test_a_killed_sweep_resumes_to_the_same_artifacts(smoke_sweep, tmp_path: Path) -> None:
+    root, _ = smoke_sweep
+    out = tmp_path / "k"
+    code = (
+        "from iamappo.pipeline.sweep import sweep; "
+        f"sweep({str(out)!r}, 'smoke', [0, 1], cpus_per_trial=1, progress=False)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.time() + 120
+    while not list(out.glob("seed-*/distill/checkpoints")) and time.time() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)  # mid-stage
+    proc.wait(timeout=60)
+    assert ray_processes() == []
+    result = sweep(out, "smoke", [0, 1], cpus_per_trial=1, progress=False)
+    assert result.failures == [] and result.ran  # what was cut short ran again
+    for seed in (0, 1):
+        assert weights(out / f"seed-{seed}") == weights(root / f"seed-{seed}")
