@@ -13,8 +13,11 @@ from pathlib import Path
 import pytest
 
 from iamappo.cli import build_parser
-from iamappo.common.config import ConfigBase, load_config
+from iamappo.common.config import ConfigBase, load_config, parse_overrides
+from iamappo.common.errors import ConfigError
 from iamappo.env.config import FMAConfig
+from iamappo.pipeline.presets import preset
+from iamappo.pipeline.sweep import grid_cells
 from iamappo.stages.distill import DistillConfig
 from iamappo.stages.finetune import FinetuneConfig
 from iamappo.stages.imitate import ImitateConfig
@@ -198,6 +201,17 @@ def test_docs_give_commands() -> None:
     assert len(COMMANDS) >= 20
 
 
+def _check_sweep_overrides(doc: str, command: str, args: argparse.Namespace) -> None:
+    """A sweep's ``key=value`` overrides and ``--grid`` axes fit its preset, as the command
+    applies them (:meth:`~iamappo.pipeline.presets.Preset.override`)."""
+    try:
+        base = preset(args.preset).override(parse_overrides(args.overrides))
+        for cell in grid_cells(args.grid):
+            base.override(cell.overrides)
+    except ConfigError as err:
+        pytest.fail(f"{doc}: {command!r}: {err}")
+
+
 @pytest.mark.parametrize(("doc", "command"), COMMANDS, ids=[c for _, c in COMMANDS])
 def test_command_is_current(doc: str, command: str) -> None:
     """Each command parses as a current one (no deprecated alias or option spelling), and its
@@ -213,6 +227,9 @@ def test_command_is_current(doc: str, command: str) -> None:
     old = [spelled for dest, _, spelled, _ in args.renamed if getattr(args, dest) is not None]
     assert not old, f"{doc}: {command!r}: deprecated spelling {old}"
     name = args.name
+    if name == "sweep":
+        _check_sweep_overrides(doc, command, args)
+        return
     overrides = [t for t in tokens[2:] if "=" in t and not t.startswith("-")]
     if overrides:
         assert name in CONFIGS, f"{doc}: {command!r}: {name} takes no overrides"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import secrets
 import shutil
 import signal
 import subprocess
@@ -30,9 +32,14 @@ def weights(run: Path) -> dict[str, str]:
     return {s: read_artifact(run / s).files[WEIGHTS] for s in TRAINED}
 
 
-def ray_processes() -> list[str]:
-    out = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
-    return [line for line in out.splitlines() if "raylet" in line or "gcs_server" in line]
+def ray_processes() -> set[int]:
+    """PIDs of Ray's servers on this machine (another sweep's may be running: compare sets)."""
+    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    rows = [line.split(None, 1) for line in out.splitlines()[1:]]
+    return {int(pid) for pid, args in rows if "raylet" in args or "gcs_server" in args}
+
+
+BEFORE = ray_processes()
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +77,7 @@ def test_a_sweep_runs_every_stage_of_every_seed_and_aggregates(smoke_sweep) -> N
     assert (result.aggregate / "aggregate.md").read_text().startswith("# Results over seeds")
     spec = json.loads((root / "sweep.json").read_text())
     assert spec["preset"] == "smoke" and spec["seeds"] == [0, 1]
-    assert ray_processes() == []  # the local Ray it started is gone
+    assert ray_processes() <= BEFORE  # the local Ray it started is gone
 
 
 def test_a_sweep_stage_is_the_reproduce_stage(smoke_sweep, tmp_path: Path) -> None:
@@ -112,21 +119,40 @@ def test_a_failing_stage_is_reported_while_the_other_seeds_finish(
 
 @pytest.mark.slow
 def test_the_same_sweep_on_a_started_cluster(tmp_path: Path) -> None:
+    """``ray start --head --block`` in its own session, so that stopping it stops exactly this
+    cluster (``ray stop`` would stop every Ray on the machine)."""
     port = 6390 + os.getpid() % 500
-    env = {**os.environ, "RAY_ADDRESS": ""}
     temp = Path("/tmp") / f"ray-{os.getpid()}"  # a unix socket path must stay short
-    start = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head"]
-    start += [f"--port={port}", "--num-cpus=2", "--node-ip-address=127.0.0.1"]
+    start = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", "--block"]
+    start += [f"--port={port}", "--num-cpus=2"]
     start += ["--include-dashboard=false", f"--temp-dir={temp}"]
-    subprocess.run(start, check=True, env=env, capture_output=True)
+    token = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    env = {**os.environ, "RAY_ADDRESS": "", **token}  # head and driver share the cluster's token
+    log = tmp_path / "head.log"
+    with log.open("w") as out:
+        head = subprocess.Popen(start, env=env, start_new_session=True, stdout=out, stderr=out)
     try:
-        result = sweep(tmp_path / "c", "smoke", [0, 1], address=f"127.0.0.1:{port}", progress=False)
-        assert result.failures == [] and len(result.ran) == 2 * len(STAGES)
+        deadline = time.time() + 90
+        while "Ray runtime started" not in log.read_text() and time.time() < deadline:
+            time.sleep(0.5)
+        address = re.search(r"ray start --address='([^']+)'", log.read_text())[1]
+        command = [sys.executable, "-m", "iamappo", "sweep", "--preset", "smoke"]
+        command += ["--seeds", "0-1", "--address", address, "--out", str(tmp_path / "c")]
+        done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert f"{2 * len(STAGES)} stage(s) ran" in done.stdout
+        for seed in (0, 1):
+            for stage in STAGES:
+                read_artifact(tmp_path / "c" / f"seed-{seed}" / stage)
     finally:
-        stop = [sys.executable, "-m", "ray.scripts.scripts", "stop", "--force"]
-        subprocess.run(stop, env=env, capture_output=True)
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
         shutil.rmtree(temp, ignore_errors=True)
-    assert ray_processes() == []
+    time.sleep(2)
+    assert ray_processes() <= BEFORE
 
 
 @pytest.mark.slow
@@ -143,7 +169,8 @@ def test_a_killed_sweep_resumes_to_the_same_artifacts(smoke_sweep, tmp_path: Pat
         time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)  # mid-stage
     proc.wait(timeout=60)
-    assert ray_processes() == []
+    time.sleep(2)
+    assert ray_processes() <= BEFORE
     result = sweep(out, "smoke", [0, 1], cpus_per_trial=1, progress=False)
     assert result.failures == [] and result.ran  # what was cut short ran again
     for seed in (0, 1):

@@ -33,7 +33,6 @@ from typing import Any
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from scipy.stats import trim_mean as scipy_trim_mean
 
 from iamappo.common.artifact import read_artifact
 from iamappo.common.errors import CheckpointError, ConfigError
@@ -45,6 +44,9 @@ from iamappo.evaluation.methods import METHODS, PAPER_METHODS
 from iamappo.evaluation.plots import smooth
 from iamappo.evaluation.report import PAIR_CLAIMS, RAN_WORST, r_at_trend
 
+INSTALL = (
+    "pip install 'iamappo[sweep]' (in a checkout: pip install -c constraints-cpu.txt -e '.[sweep]')"
+)
 SCHEMA = "iamappo-aggregate"
 SCHEMA_VERSION = 1
 SWEEP_FILE = "sweep.json"
@@ -107,10 +109,7 @@ def _rliable() -> tuple[Any, Any]:
     try:
         from rliable import library, metrics
     except ImportError as err:
-        raise ConfigError(
-            "aggregating over seeds needs rliable: pip install -c constraints-cpu.txt "
-            "'iamappo[sweep]'"
-        ) from err
+        raise ConfigError(f"aggregating over seeds needs rliable: {INSTALL}") from err
     return library, metrics
 
 
@@ -137,7 +136,7 @@ class _Bootstrap:
         k = scores.shape[1]
 
         def aggregates(x: np.ndarray) -> np.ndarray:
-            return np.concatenate([scipy_trim_mean(x, 0.25, axis=0), x.mean(axis=0)])
+            return np.concatenate([_trim_mean(x, axis=0), x.mean(axis=0)])
 
         with warnings.catch_warnings():  # arch deprecates random_state, which rliable passes
             warnings.simplefilter("ignore", FutureWarning)
@@ -206,7 +205,14 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def _iqm(x: np.ndarray) -> float:
-    return float(scipy_trim_mean(x, 0.25, axis=None))
+    return float(_trim_mean(x, axis=None))
+
+
+def _trim_mean(x: np.ndarray, axis: int | None) -> np.ndarray:
+    """The interquartile mean (25 % cut from each end), rliable's IQM, along ``axis``."""
+    from scipy.stats import trim_mean  # rliable's own dependency, installed with it
+
+    return trim_mean(x, 0.25, axis=axis)
 
 
 def _current_metrics(run: Path) -> dict[str, Any]:

@@ -1,7 +1,8 @@
 """``iamappo sweep``: one reproduce pipeline per seed (and per grid cell), each stage a Ray task.
 
-Built on Ray core. With no address a local Ray is started inside the command (bound to
-127.0.0.1, no dashboard) and stopped when the sweep ends or is interrupted; with an address
+Built on Ray core. With no address a new local Ray is started inside the command (no
+dashboard; Ray 2.60's token authentication on, its default) and stopped when the sweep ends or
+is interrupted (SIGTERM, Ctrl-C); with an address
 (``auto``, ``ray://...`` or ``HOST:PORT``) the same command runs on an existing cluster, whose
 nodes must see the output directory (a shared filesystem). Stages that do not depend on each
 other run side by side (teacher8 with teacher4, finetune_ce with imitate and finetune_il, seeds
@@ -38,14 +39,14 @@ from tqdm import tqdm
 from iamappo.common.config import parse_overrides
 from iamappo.common.errors import ConfigError
 from iamappo.common.files import write_atomic
-from iamappo.evaluation.aggregate import SWEEP_FILE, aggregate
+from iamappo.common.lock import hold
+from iamappo.evaluation.aggregate import INSTALL, SWEEP_FILE, aggregate
 from iamappo.pipeline.presets import STAGES, UPSTREAM, Preset, preset
 
 log = logging.getLogger(__name__)
 
 SCHEMA = "iamappo-sweep"
 SCHEMA_VERSION = 1
-INSTALL = "pip install -c constraints-cpu.txt 'iamappo[sweep]'"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,20 +196,34 @@ def sweep(
     base = preset(preset_name).override(overrides or {})
     cells = grid_cells(grid)
     plans = {c.name: base.override(c.overrides) for c in cells}  # refuse bad overrides first
+    hold(root)  # one sweep writes a sweep directory at a time (LockError at once otherwise)
     _claim_directory(root, _spec(preset_name, seeds, cells) | {"overrides": dict(overrides or {})})
     local = address is None
     if local:
         ray.init(
+            address="local",  # a new instance, never a cluster that happens to run here
             num_cpus=os.cpu_count(),
             include_dashboard=False,
-            _node_ip_address="127.0.0.1",
             log_to_driver=False,
             configure_logging=False,
         )
     else:
-        ray.init(address=address, log_to_driver=False, configure_logging=False)
+        try:
+            ray.init(address=address, log_to_driver=False, configure_logging=False)
+        except ConnectionError as err:
+            raise ConfigError(
+                f"--address {address}: cannot connect ({err}); is the cluster up at that "
+                "address, and does this shell hold its token (RAY_AUTH_MODE=token and "
+                "RAY_AUTH_TOKEN, as the nodes were started with; see docs/sweep.md)?"
+            ) from err
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
+        largest = max(n["Resources"].get("CPU", 0) for n in ray.nodes() if n["Alive"])
+        if cpus_per_trial > largest:
+            raise ConfigError(
+                f"--cpus-per-trial {cpus_per_trial}: no node of the Ray cluster has that many "
+                f"CPUs (the largest has {largest:g}); every task would wait forever"
+            )
         ran, failures = _schedule(ray, root, plans, cells, seeds, cpus_per_trial, progress, device)
     finally:
         signal.signal(signal.SIGTERM, previous)
