@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from iamappo.common.errors import ConfigError
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.env.core import (
     EVENTS,
@@ -282,3 +283,65 @@ def test_an_action_of_another_float_dtype_is_cast_to_the_envs(dtype: torch.dtype
     ):
         assert torch.equal(x, y)  # the same step as the action cast by the caller, bit for bit
     assert cast.dtype == torch.float32
+
+
+# ---- task v2: physics substeps ----
+def test_substeps_hold_the_action_and_integrate_each_substep() -> None:
+    """Ten substeps of 0.1 s against a hand loop of the MPE update with the action held."""
+    config = FMAConfig(substeps=10, adversary_policy="stationary", init_jitter=0.0)
+    env = FMAEnv(config, num_envs=2, seed=3)
+    p, v = env.state.p.clone(), env.state.v.clone()
+    action = torch.full((2, config.num_agents, 2), 0.3)
+    env.step(action)
+    for _ in range(10):
+        v = v * (1 - config.damping) + action * config.accel_gain / config.mass * config.dt
+        speed = v.norm(dim=-1, keepdim=True)
+        v = torch.where(speed > 0.5, v / speed * 0.5, v)  # every agent is in F8: 0.5 m/s
+        p = p + v * config.dt
+    torch.testing.assert_close(env.state.v, v)
+    torch.testing.assert_close(env.state.p, p)
+    assert config.step_seconds == pytest.approx(1.0)
+
+
+def test_a_collision_counts_when_an_agent_passes_the_disc_within_a_step() -> None:
+    """Agents that pass within delta_safe of the pursuer mid-step collide though they are clear
+    of it at both ends of the step; one 1 s substep sees only the end and misses them."""
+    collisions = {}
+    for substeps, dt in ((10, 0.1), (1, 1.0)):
+        config = FMAConfig(
+            substeps=substeps, dt=dt, damping=0.0, adversary_policy="stationary", evasion_radius=1.8
+        )
+        env = FMAEnv(config, num_envs=1, seed=0)
+        env.state.p_e = torch.zeros(1, 2)
+        env.state.p = torch.zeros_like(env.state.p) + torch.tensor([-0.25, 1.79])
+        env.state.v = torch.zeros_like(env.state.v) + torch.tensor([0.5, 0.0])  # F8's top speed
+        assert float(env.state.p[0, 0].norm()) > config.evasion_radius  # clear at the start
+        result = env.step(torch.zeros(1, config.num_agents, 2))
+        assert float(env.state.p[0, 0].norm()) > config.evasion_radius  # and at the end
+        collisions[substeps] = int(result.events.collisions[0])
+    assert collisions == {10: 8, 1: 0}
+
+
+def test_task_v2_and_mpe_01s_are_named_configs() -> None:
+    v2 = FMAConfig.task("v2")
+    assert (v2.substeps, v2.evasion_radius, v2.template_radii) == (10, 1.8, (0.9, 0.7))
+    assert FMAConfig.task("mpe-0.1s") == FMAConfig()
+    assert FMAConfig.task("v2", episode_length=20).episode_length == 20
+    with pytest.raises(ConfigError, match="task 'v3'"):
+        FMAConfig.task("v3")
+    with pytest.raises(ConfigError, match="substeps"):
+        FMAConfig(substeps=0)
+
+
+def test_the_scripted_action_reaches_its_velocity_by_the_end_of_a_held_step() -> None:
+    from iamappo.env.heuristic import velocity_action
+
+    for substeps in (1, 10):
+        config = FMAConfig(substeps=substeps, dt=0.1, adversary_policy="stationary")
+        v0 = torch.tensor([[0.1, -0.2]])
+        desired = torch.tensor([[0.3, 0.2]])
+        a = velocity_action(config, v0, desired)
+        v = v0
+        for _ in range(substeps):
+            v = v * (1 - config.damping) + a * config.accel_gain / config.mass * config.dt
+        torch.testing.assert_close(v, desired)

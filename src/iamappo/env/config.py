@@ -7,6 +7,7 @@ import functools
 import itertools
 import math
 import typing
+from typing import Any
 
 from iamappo.common.config import ConfigBase
 from iamappo.common.errors import ConfigError
@@ -73,9 +74,13 @@ class FMAConfig(ConfigBase):
     template_radii: tuple[float, ...] = (1.0, 0.7)
     """Circumradius (m) of each formation's template, a regular c-gon centred at the origin."""
     dt: float = 0.1
-    """Integration step (s)."""
+    """Integration step (s): one physics substep."""
+    substeps: int = 1
+    """Physics substeps per env step, the action held for all of them; a step lasts
+    ``substeps * dt`` s (:attr:`step_seconds`). 1 is MPE's step (task ``mpe-0.1s``); 10 makes
+    the one-second step of task ``v2`` (:data:`TASKS`)."""
     damping: float = 0.25
-    """MPE velocity damping per step."""
+    """MPE velocity damping per substep."""
     mass: float = 1.0
     """Agent mass (kg)."""
     accel_gain: float = 4.0
@@ -96,6 +101,18 @@ class FMAConfig(ConfigBase):
     """Std (m) of Gaussian noise on each agent's initial slot of the F_N template."""
     adversary_init_distance: tuple[float, float] = (5.0, 7.0)
     """The adversary starts at a uniform angle, [min, max) metres from the swarm centre."""
+
+    @property
+    def step_seconds(self) -> float:
+        """Duration (s) of one env step: ``substeps * dt``."""
+        return self.substeps * self.dt
+
+    @classmethod
+    def task(cls, name: str, **changes: Any) -> FMAConfig:
+        """The named task of :data:`TASKS` (e.g. ``"v2"``, ``"mpe-0.1s"``), with ``changes``."""
+        if name not in TASKS:
+            raise ConfigError(f"task {name!r}: expected one of {sorted(TASKS)}")
+        return cls(**{**TASKS[name], **changes})
 
     # ---- derived sizes ----
     @property
@@ -144,6 +161,7 @@ class FMAConfig(ConfigBase):
         """Value checks; the types (ints, floats, nested tuples) are checked by ConfigBase."""
         need = self.need
         need(self.num_agents >= 2, "num_agents", "the task needs a swarm: at least 2 agents")
+        need(1 <= self.substeps <= 1000, "substeps", "must be in 1..1000")
         need(len(self.formations) >= 1, "formations", "must list at least one formation size")
         need(
             len(set(self.formations)) == len(self.formations),
@@ -238,12 +256,15 @@ class FMAConfig(ConfigBase):
                 f"= {change:.3g} m/s per step, must be <= {MAX_MAGNITUDE:g}: beyond ~1e19 "
                 "float32 overflows in the speed clip and the agents freeze"
             )
-        reach = self.episode_length * self.dt * max(*self.max_speeds, self.adversary_speed)
+        reach = (
+            self.episode_length * self.step_seconds * max(*self.max_speeds, self.adversary_speed)
+        )
         if not reach <= MAX_MAGNITUDE:
             raise ConfigError(
-                f"{self._values(['episode_length', 'dt', 'max_speeds', 'adversary_speed'])}: "
-                f"an episode can cover episode_length * dt * top speed = {reach:.3g} m, which "
-                f"must be <= {MAX_MAGNITUDE:g}: beyond ~1e19 m float32 squared distances overflow"
+                f"{self._values(['episode_length', 'substeps', 'dt', 'max_speeds'])}: "
+                f"an episode can cover episode_length * substeps * dt * top speed = {reach:.3g} "
+                f"m, which must be <= {MAX_MAGNITUDE:g}: beyond ~1e19 m float32 squared "
+                "distances overflow"
             )
 
     def _values(self, names: list[str]) -> str:
@@ -256,3 +277,17 @@ def _number_fields() -> tuple[str, ...]:
     """Fields of :class:`FMAConfig` that hold floats or tuples of floats."""
     numbers = (float, tuple[float, ...], tuple[float, float])
     return tuple(n for n, hint in typing.get_type_hints(FMAConfig).items() if hint in numbers)
+
+
+TASKS: dict[str, dict[str, Any]] = {
+    "mpe-0.1s": {},
+    "v2": {"substeps": 10, "evasion_radius": 1.8, "template_radii": (0.9, 0.7)},
+}
+"""Named readings of the task, as changes to :class:`FMAConfig`'s defaults.
+
+``mpe-0.1s``: one 0.1 s MPE step per env step, delta_safe 1.2 m, F8 of circumradius 1.0 m (the
+first reading, the defaults). ``v2``: a one-second step of 10 physics substeps, so that the
+paper's gamma = 0.8 looks about 5 s ahead; delta_safe 1.8 m and F8 0.9 m, so that an F8
+stretched by phi_f cannot enclose the pursuer (0.9 + 0.75 < 1.8) while its agents are still
+clear when the central rule splits at 2.8 m (0.9 + 1.8 < 2.8). See docs/assumptions.md.
+"""

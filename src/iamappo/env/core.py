@@ -255,19 +255,32 @@ def physics_step(
 ) -> tuple[torch.Tensor, ...]:
     """Move agents (MPE integration) and the adversary for one dt; returns (p, v, p_e, v_e)."""
     force = action.clamp(-1.0, 1.0) * config.accel_gain  # [B, N, 2]
-    if config.contacts:
-        force = force + contact_forces(config, state.p)
-    v = state.v * (1.0 - config.damping) + force / config.mass * config.dt
-    speed = norm(v, keepdim=True)
     v_max = tables.max_speed[kidx].unsqueeze(-1)  # [B, N, 1], each agent's own pattern
+    return substep(config, state.p, state.v, state.p_e, force, v_max)
+
+
+def substep(
+    config: FMAConfig,
+    p: torch.Tensor,
+    v: torch.Tensor,
+    p_e: torch.Tensor,
+    force: torch.Tensor,
+    v_max: torch.Tensor,
+) -> tuple[torch.Tensor, ...]:
+    """One dt of MPE integration under the held ``force [B, N, 2]`` (N) and speed limits
+    ``v_max [B, N, 1]`` (m/s), and of the adversary; returns (p, v, p_e, v_e)."""
+    if config.contacts:
+        force = force + contact_forces(config, p)
+    v = v * (1.0 - config.damping) + force / config.mass * config.dt
+    speed = norm(v, keepdim=True)
     v = torch.where(speed > v_max, v / speed.clamp_min(1e-12) * v_max, v)
-    p = state.p + v * config.dt
+    moved = p + v * config.dt
     # adversary: simultaneous move toward the point its policy picks, without overshoot
-    heading = ADVERSARY_POLICIES[config.adversary_policy](state.p, state.p_e) - state.p_e
+    heading = ADVERSARY_POLICIES[config.adversary_policy](p, p_e) - p_e
     gap = norm(heading, keepdim=True)
     travel = gap.clamp(max=config.adversary_speed * config.dt)
     v_e = heading / gap.clamp_min(1e-12) * travel / config.dt
-    return p, v, state.p_e + v_e * config.dt, v_e
+    return moved, v, p_e + v_e * config.dt, v_e
 
 
 def off_diagonal(x: torch.Tensor) -> torch.Tensor:
@@ -368,10 +381,14 @@ def rewards_and_events(
     obs: Observation,
     prev_pattern: torch.Tensor,
     kidx: torch.Tensor | None = None,
+    closest_sq: torch.Tensor | None = None,
 ) -> tuple[RewardTerms, Events]:
     """R(t) and its terms, and the event counts, of the post-step ``state``.
 
     ``kidx [B, N]``, the formation index of ``state.pattern``, is recomputed when not given.
+    ``closest_sq [B, N]``: each agent's smallest squared distance to the pursuer over the
+    step's substeps (a collision is an agent within delta_safe at any substep); None: the
+    post-step distance (one substep).
     """
     kidx = tables.pattern_index(state.pattern) if kidx is None else kidx
     present, centre, error, gid = group_geometry(tables, state.p, kidx)
@@ -383,8 +400,9 @@ def rewards_and_events(
     outside = radius > config.target_radius
     agent_a = -(config.k_a * torch.exp(config.alpha * radius)).clamp(max=config.phi_m) * outside
     # eq. (reward sum): agents within delta_safe of the adversary
-    to_adversary = square_distance(state.p, state.p_e.unsqueeze(1)).squeeze(-1)
-    hit = to_adversary < config.evasion_radius**2  # [B, N]
+    if closest_sq is None:
+        closest_sq = square_distance(state.p, state.p_e.unsqueeze(1)).squeeze(-1)
+    hit = closest_sq < config.evasion_radius**2  # [B, N], at any substep
     collisions = hit.sum(-1)
     # eq. (vf): - sum over ordered pairs of distinct existing groups of centre distances
     pair = present.unsqueeze(-1) & present.unsqueeze(-2)
@@ -419,7 +437,9 @@ def step(
     action: torch.Tensor,
     pattern: torch.Tensor,
 ) -> tuple[FMAState, Observation, RewardTerms, Events]:
-    """One step of B episodes: agents act under ``pattern`` (speed limit, groups), then reward.
+    """One step of B episodes: agents act under ``pattern`` (speed limit, groups) for
+    ``config.substeps`` physics substeps with the action held, then reward (once, on the
+    post-step state; collisions count any substep).
 
     Args:
         action: ``[B, N, 2]`` accelerations in [-1, 1] (clipped) times ``accel_gain``.
@@ -431,10 +451,19 @@ def step(
     """
     pattern = pattern.long()
     kidx = tables.pattern_index(pattern)
-    p, v, p_e, v_e = physics_step(config, tables, state, action, kidx)
+    force = action.clamp(-1.0, 1.0) * config.accel_gain  # [B, N, 2], held for the step
+    v_max = tables.max_speed[kidx].unsqueeze(-1)  # [B, N, 1], each agent's own pattern
+    p, v, p_e, v_e, closest = state.p, state.v, state.p_e, state.v_e, None
+    for _ in range(config.substeps):  # only positions and velocities move between substeps
+        p, v, p_e, v_e = substep(config, p, v, p_e, force, v_max)
+        if config.substeps > 1:
+            gap = square_distance(p, p_e.unsqueeze(1)).squeeze(-1)
+            closest = gap if closest is None else torch.minimum(closest, gap)
     moved = dataclasses.replace(state, p=p, v=v, p_e=p_e, v_e=v_e, pattern=pattern, t=state.t + 1)
     obs = observe(config, tables, moved, kidx)
-    rewards, events = rewards_and_events(config, tables, moved, obs, state.pattern, kidx)
+    rewards, events = rewards_and_events(
+        config, tables, moved, obs, state.pattern, kidx, closest_sq=closest
+    )
     moved.episode_return = state.episode_return + rewards.total
     moved.episode_terms = state.episode_terms + rewards.stacked()
     moved.episode_events = state.episode_events + events.stacked()

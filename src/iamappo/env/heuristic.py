@@ -18,14 +18,22 @@ def heuristic_action(
     state: FMAState,
     pattern: torch.Tensor,
     edge_radius: float = 5.5,
-    slot_gain: float = 2.0,
+    slot_gain: float | None = None,
 ) -> torch.Tensor:
     """Accelerations ``[B, N, 2]`` in [-1, 1] for agents holding ``pattern [B, N]``.
 
+    The action is the one that reaches the desired velocity by the end of the step, held for
+    the step's ``substeps`` (the velocity settles within about a second, so with a one-second
+    step it is the steady state).
+
     Args:
         edge_radius: (m) beyond it a group stops moving outward and slides along the edge.
-        slot_gain: (1/s) proportional gain pulling an agent to its slot.
+        slot_gain: (1/s) proportional gain pulling an agent to its slot; None: 2/s, at most
+            0.5 per step (a larger share of the error per step overshoots once a step lasts
+            longer than the velocity takes to settle).
     """
+    if slot_gain is None:
+        slot_gain = min(2.0, 0.5 / config.step_seconds)
     kidx = tables.pattern_index(pattern)
     n = pattern.shape[-1]
     centre = tables.group_centre(state.p, pattern)  # [B, N, 2]
@@ -42,10 +50,19 @@ def heuristic_action(
     desired = v_max * heading + slot_gain * (centre + slot - state.p)
     speed = torch.linalg.vector_norm(desired, dim=-1, keepdim=True)
     desired = torch.where(speed > v_max, desired / speed.clamp_min(1e-9) * v_max, desired)
-    # invert the MPE update v' = v (1 - damping) + a * gain / mass * dt
-    accel = (
-        (desired - state.v * (1 - config.damping)) * config.mass / (config.accel_gain * config.dt)
-    )
+    return velocity_action(config, state.v, desired)
+
+
+def velocity_action(config: FMAConfig, v: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
+    """The action ``[..., 2]`` in [-1, 1] that takes velocities ``v`` to ``desired`` (m/s) by
+    the end of one step, held for its ``substeps`` (before the speed clip).
+
+    Inverts K substeps of the MPE update v' = q v + a gain / m dt (q = 1 - damping):
+    v_K = q^K v + a gain / m dt (1 - q^K) / (1 - q); K = 1 is one MPE step.
+    """
+    q, k = 1 - config.damping, config.substeps
+    held = 1.0 if k == 1 else (1 - q**k) / (1 - q)
+    accel = (desired - v * q**k) * config.mass / (config.accel_gain * config.dt * held)
     return accel.clamp(-1.0, 1.0)
 
 
