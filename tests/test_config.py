@@ -219,7 +219,7 @@ def test_large_but_sane_values_are_accepted(changes: dict) -> None:
 
 
 def test_a_single_agent_is_refused_naming_num_agents() -> None:
-    with pytest.raises(ConfigError, match=r"FMAConfig\.num_agents=1: .*at least 2"):
+    with pytest.raises(ConfigError, match=r"FMAConfig\.num_agents=1: .*swarm of 2\.\.4096"):
         FMAConfig(**ONE_AGENT)
 
 
@@ -265,3 +265,19 @@ def test_mappo_non_finite_numbers_are_refused_naming_the_field(field: str, value
 def test_mappo_init_log_std_far_outside_float32_is_refused(value: float) -> None:
     with pytest.raises(ConfigError, match=r"MAPPOConfig\.init_log_std="):
         MAPPOConfig(init_log_std=value)
+
+
+@pytest.mark.parametrize("seed", [-1, 2**32, 99999999999999999999])
+def test_a_seed_out_of_range_is_refused_by_every_seeded_config(seed: int) -> None:
+    from iamappo.stages.distill import DistillConfig
+    from iamappo.stages.imitate import ImitateConfig
+
+    for cls in (MAPPOConfig, DistillConfig, ImitateConfig):
+        with pytest.raises(ConfigError, match=rf"{cls.__name__}\.seed"):
+            cls(seed=seed)
+    assert MAPPOConfig(seed=2**32 - 1).seed == 2**32 - 1
+
+
+def test_an_absurd_swarm_size_is_refused_without_overflow() -> None:
+    with pytest.raises(ConfigError, match=r"FMAConfig\.num_agents=10+: .*MAX_AGENTS"):
+        FMAConfig(num_agents=10**30)

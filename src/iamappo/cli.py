@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from iamappo import __version__
-from iamappo.common.config import load_config, parse_overrides
+from iamappo.common.config import SEED_MAX, load_config, parse_overrides
 from iamappo.common.errors import CheckpointError, ConfigError, LockError, TrainingError
 
 REMOVED_IN = "0.3"
@@ -38,10 +38,6 @@ RULES = ("ce", "il")
 """The frozen division rules of fine-tuning (``FinetuneConfig.rule``)."""
 RENDER_EPISODES = 16
 """Seeded episodes ``render`` runs to pick the one it draws."""
-SEED_MAX = 2**32 - 1
-"""The largest ``--seed``. NumPy's ``RandomState`` and most other generators take seeds in
-[0, 2**32); the seeds derived from one (``seed + 2``, the evaluation's ``EVAL_SEED + seed``)
-stay far inside torch's 64-bit range, which 99999999999999999999 overflowed deep in the env."""
 
 EXAMPLES = """\
 examples:

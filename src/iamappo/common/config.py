@@ -32,6 +32,11 @@ C = TypeVar("C", bound="ConfigBase")
 _FLOAT = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")
 
 
+SEED_MAX = 2**32 - 1
+"""The largest seed a config takes: numpy's generators take [0, 2**32); the seeds derived from
+one (seed + 2, 12345 + seed) stay far inside torch's 64-bit range."""
+
+
 def is_int(x: Any) -> bool:
     """An int that is not a bool (``True`` is an int to Python, not a count to a config)."""
     return isinstance(x, int) and not isinstance(x, bool)
@@ -104,6 +109,10 @@ class ConfigBase:
         """Unless ``ok``, raise ``ConfigError`` naming ``field``, its value and what is allowed."""
         if not ok:
             raise ConfigError(f"{type(self).__name__}.{field}={getattr(self, field)!r}: {allowed}")
+
+    def need_seed(self, name: str = "seed") -> None:
+        """The named field is a seed in 0..:data:`SEED_MAX`."""
+        self.need(0 <= getattr(self, name) <= SEED_MAX, name, f"must be in 0..{SEED_MAX}")
 
     def need_finite(self, *names: str) -> None:
         """Every named float field is finite."""

@@ -15,6 +15,10 @@ from iamappo.env.adversary import ADVERSARY_POLICIES
 
 Team = tuple[int, ...]
 
+MAX_AGENTS = 4096
+"""The largest swarm: pairwise terms are [B, N, N] tensors, so N = 4096 is 64 MB per env in
+float32, and a larger count in an override or a record is a typo (10**30 overflowed in
+validation)."""
 MAX_MAGNITUDE = 1e12
 """Largest magnitude accepted for any number of the task, in its SI unit (m, m/s, s, kg, N,
 reward per agent-step), and for two derived ones: the per-step velocity change at full thrust
@@ -160,7 +164,11 @@ class FMAConfig(ConfigBase):
     def validate(self) -> None:
         """Value checks; the types (ints, floats, nested tuples) are checked by ConfigBase."""
         need = self.need
-        need(self.num_agents >= 2, "num_agents", "the task needs a swarm: at least 2 agents")
+        need(
+            2 <= self.num_agents <= MAX_AGENTS,
+            "num_agents",
+            f"the task needs a swarm of 2..{MAX_AGENTS} agents (env.config.MAX_AGENTS)",
+        )
         need(1 <= self.substeps <= 1000, "substeps", "must be in 1..1000")
         need(len(self.formations) >= 1, "formations", "must list at least one formation size")
         need(

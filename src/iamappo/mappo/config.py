@@ -74,6 +74,7 @@ class MAPPOConfig(ConfigBase):
 
     def validate(self) -> None:
         """Value checks; the types are checked by ConfigBase."""
+        self.need_seed()
         need = self.need
         self.need_finite(*_float_fields())
         for name in ("num_envs", "rollout_steps", "update_epochs", "num_minibatches"):

@@ -91,6 +91,7 @@ class DistillConfig(ConfigBase):
     """Checkpoints kept on disk."""
 
     def validate(self) -> None:
+        self.need_seed()
         need = self.need
         for name in ("episodes_per_teacher", "holdout_episodes", "num_envs", "capacity"):
             need(getattr(self, name) >= 1, name, "must be >= 1")

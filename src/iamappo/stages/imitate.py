@@ -92,7 +92,7 @@ class ImitateConfig(ConfigBase):
             need(getattr(self, name) >= 1, name, "an int >= 1")
         for name in ("checkpoint_every", "keep_checkpoints"):
             need(getattr(self, name) >= 1, name, "an int >= 1")
-        need(self.seed >= 0, "seed", "an int >= 0")
+        self.need_seed()
         need(self.features in FEATURE_SETS, "features", f"one of {FEATURE_SETS}")
         need(math.isfinite(self.lr) and self.lr > 0, "lr", "a finite number > 0")
         need(
