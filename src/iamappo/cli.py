@@ -123,17 +123,17 @@ def summary_table(rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str]) ->
 
 
 def methods_table(rows: Mapping[str, Mapping[str, Any]]) -> str:
-    """The evaluated methods (``MethodResult.metrics()`` by name) in 72 columns: R per episode
+    """The evaluated methods (``MethodResult.metrics()`` by name) in 77 columns: R per episode
     with its 95 % CI half-width, events per episode, and kB (1000 B) per episode."""
     head = (
-        f"{'method':<6}  {'R/episode ± 95% CI':>20}  {'collisions':>10}  {'out-of-area':>11}  "
+        f"{'method':<11}  {'R/episode ± 95% CI':>20}  {'collisions':>10}  {'out-of-area':>11}  "
         f"{'switches':>8}  {'kB/episode':>10}"
     )
     lines = [head]
     for name, m in rows.items():
         r = f"{m['R_per_episode']:.1f} ± {m['R_per_episode_ci95']:.1f}"
         lines.append(
-            f"{name:<6}  {r:>20}  {m['collisions']:>10.2f}  {m['out_of_area']:>11.2f}  "
+            f"{name:<11}  {r:>20}  {m['collisions']:>10.2f}  {m['out_of_area']:>11.2f}  "
             f"{m['switches']:>8.2f}  {m['comm_overall_kB']:>10.3f}"
         )
     return "\n".join(lines)
