@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 from PIL import Image
+from stage_records import write_stages
 
-from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact, state_bytes, write_artifact
+from iamappo.common.artifact import RECORD, read_artifact
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.files import sha256_file
 from iamappo.common.lock import LOCK
@@ -36,30 +37,12 @@ from iamappo.evaluation.report import communication_markdown
 from iamappo.hierarchy import comm
 from iamappo.hierarchy.rollout import rollout
 from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim
-from iamappo.stages.distill import DistillConfig
-from iamappo.stages.finetune import FinetuneConfig
-from iamappo.stages.imitate import ImitateConfig
 
 ENV = FMAConfig(episode_length=10)
 E = 8
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "evaluation.md"
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-def record(path: Path, stage: str, kind: str, module: torch.nn.Module, config, upstream) -> Path:
-    """``module`` written as the artifact of ``stage``, as that stage's ``train`` records it."""
-    write_artifact(
-        path,
-        stage=stage,
-        kind=kind,
-        files={WEIGHTS: state_bytes(module)},
-        config=config,
-        upstream=upstream,
-        env=ENV.to_dict(),
-        network=module.spec(),
-    )
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -69,32 +52,10 @@ def artifacts(tmp_path_factory: pytest.TempPathFactory) -> Artifacts:
     root = tmp_path_factory.mktemp("artifacts")
     torch.manual_seed(0)
     actor = GaussianActor(ENV.team_obs_dim, 2, (16, 16), init_log_std=-0.5)
-    student = record(root / "distill", "distill", "actor", actor, DistillConfig().to_dict(), {})
-    student_id = read_artifact(student).identity()
     pi_f = DivisionPolicy(
         division_feature_dim(ENV.num_agents, ENV.num_formations), ENV.num_formations, (16,)
     )
-    imitated = record(
-        root / "imitate",
-        "imitate",
-        "division_policy",
-        pi_f,
-        ImitateConfig().to_dict(),
-        {"distill": student_id},
-    )
-    tuned = {}
-    for rule in ("ce", "il"):
-        # as finetune.train records it: the trainer's hidden sizes are the student's
-        config = FinetuneConfig(rule=rule).replace(mappo={"hidden_sizes": (16, 16)})
-        upstream = {"distill": student_id}
-        if rule == "il":
-            upstream["imitate"] = read_artifact(imitated).identity()
-        tuned[rule] = record(
-            root / f"finetune_{rule}", "finetune", "actor", actor, config.to_dict(), upstream
-        )
-    return Artifacts(
-        distill=student, imitate=imitated, finetune_ce=tuned["ce"], finetune_il=tuned["il"]
-    )
+    return write_stages(root, ENV, actor, pi_f)
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 from PIL import Image
+from stage_records import write_stages
 
-from iamappo.common.artifact import WEIGHTS, read_artifact, state_bytes, write_artifact
+from iamappo.common.artifact import read_artifact
 from iamappo.common.errors import CheckpointError
 from iamappo.common.networks import GaussianActor
 from iamappo.common.runlog import RunLog
@@ -29,9 +30,6 @@ from iamappo.evaluation.report import (
 )
 from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim
 from iamappo.mappo.trainer import EPISODE_COLUMNS
-from iamappo.stages.distill import DistillConfig
-from iamappo.stages.finetune import FinetuneConfig
-from iamappo.stages.imitate import ImitateConfig
 
 ENV = FMAConfig(episode_length=10)
 
@@ -141,20 +139,6 @@ def log(run: Path, columns: tuple[str, ...], rows: list[dict[str, float]]) -> No
     table.close()
 
 
-def record(run: Path, stage: str, kind: str, module: torch.nn.Module, config, upstream) -> dict:
-    """``module`` as ``stage``'s artifact in ``run``; returns its identity."""
-    return write_artifact(
-        run,
-        stage=stage,
-        kind=kind,
-        files={WEIGHTS: state_bytes(module)},
-        config=config,
-        upstream=upstream,
-        env=ENV.to_dict(),
-        network=module.spec(),
-    ).identity()
-
-
 def make_run(root: Path) -> Path:
     """A reproduce run's layout: untrained networks as the stages' artifacts, hand-written
     ``metrics.csv`` logs (R_at rises under CE, falls under IL) and an evaluation of them."""
@@ -163,21 +147,10 @@ def make_run(root: Path) -> Path:
     pi_f = DivisionPolicy(
         division_feature_dim(ENV.num_agents, ENV.num_formations), ENV.num_formations, (8,)
     )
-    student = record(root / "distill", "distill", "actor", actor, DistillConfig().to_dict(), {})
-    imitated = record(
-        root / "imitate",
-        "imitate",
-        "division_policy",
-        pi_f,
-        ImitateConfig().to_dict(),
-        {"distill": student},
-    )
+    write_stages(root, ENV, actor, pi_f)
     mappo = ("env_steps", *EPISODE_COLUMNS)
     for rule, r_at in (("ce", (-9.0, -1.0)), ("il", (-1.0, -9.0))):
-        config = FinetuneConfig(rule=rule).replace(mappo={"hidden_sizes": (16,)})
-        upstream = {"distill": student} | ({"imitate": imitated} if rule == "il" else {})
         run = root / f"finetune_{rule}"
-        record(run, "finetune", "actor", actor, config.to_dict(), upstream)
         rows = [
             {"env_steps": 40.0 * k, "episode/R_at": r_at[0] if k < 5 else r_at[1]}
             for k in range(10)
