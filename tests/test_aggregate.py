@@ -49,7 +49,10 @@ def evaluation(seed: int, distill: dict) -> EvaluationResult:
         events = torch.full((episodes, 4), float(seed), dtype=torch.float64)
         kb = {"IL": 4.0, "IA": 4.5, "LF": 11.0}.get(name, 14.6) * comm.BITS_PER_KB
         bits = comm.Bits(torch.zeros(episodes, dtype=torch.float64), torch.full((episodes,), kb))
-        results[name] = MethodResult(METHODS[name], returns, events, bits, ENV.episode_length, 0.1)
+        shares = torch.full((episodes, 3), 0.5, dtype=torch.float64)
+        results[name] = MethodResult(
+            METHODS[name], returns, events, bits, ENV.episode_length, 0.1, shares
+        )
     artifacts = {"distill": distill, "imitate": None, "finetune_ce": None, "finetune_il": None}
     return EvaluationResult(episodes, 12345 + seed, ENV, artifacts, results, {})
 

@@ -255,15 +255,31 @@ def test_reproduce_passes_device_and_seed(monkeypatch, tmp_path, capsys) -> None
 
     calls = []
 
-    def reproduce(root, preset, seed=0, progress=True, device="cpu"):
-        calls.append((root, preset, seed, device))
+    def reproduce(root, preset, seed=0, progress=True, device="cpu", task=None):
+        calls.append((root, preset, seed, device, task))
         (tmp_path / "report.md").write_text("# r\n\n## The paper's claims\n\nclaims here\n\n## x\n")
         return tmp_path
 
     monkeypatch.setattr(pipeline, "reproduce", reproduce)
     rc, out, _ = run(["reproduce", "--preset", "smoke", "--seed", "3", "--device", "meta"], capsys)
-    assert rc == 0 and calls == [("runs/smoke-seed3", "smoke", 3, "meta")]
+    assert rc == 0 and calls == [("runs/smoke-seed3", "smoke", 3, "meta", None)]
     assert "claims here" in out and "report.md" in out
+    rc, _, _ = run(["reproduce", "--preset", "smoke", "--task", "mpe-0.1s"], capsys)
+    assert rc == 0 and calls[-1] == ("runs/smoke", "smoke", 0, "cpu", "mpe-0.1s")
+
+
+def test_task_flag_sets_the_named_reading_of_the_task(tmp_path, capsys) -> None:
+    from iamappo.cli import _teacher_config, build_parser
+
+    parser = build_parser()
+    for task, substeps, radius in (("mpe-0.1s", 1, 1.2), ("v2", 10, 1.8), (None, 10, 1.8)):
+        argv = ["teacher", "--formation", "4", "--out", str(tmp_path / "t")]
+        argv += ["--task", task] if task else []
+        config = _teacher_config(parser.parse_args([*argv, "env.episode_length=30"]))
+        assert (config.env.substeps, config.env.evasion_radius) == (substeps, radius)
+        assert config.env.episode_length == 30 and config.env.task_name == (task or "v2")
+    rc, _, err = run(["demo", "--task", "v3"], capsys)
+    assert rc == 2 and "--task" in err and "mpe-0.1s" in err
 
 
 # ---- end to end ----

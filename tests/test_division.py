@@ -16,6 +16,7 @@ from iamappo.hierarchy.rules import (
     FunctionRule,
     LeaderFollowerRule,
     LearnedRule,
+    LocalRule,
     aggregate_confidence,
     central_confidence,
     central_rule,
@@ -196,6 +197,28 @@ def test_o_rule_features_apply_the_central_rule_to_what_each_agent_hears() -> No
         division_features(env, "beta")
 
 
+def test_the_local_rule_is_the_central_rule_at_each_agents_estimate_then_aggregated() -> None:
+    env = FMAEnv(num_envs=1)
+    p_e = torch.tensor([[-5.0, 2.5]])
+    place(env, CLUSTERS[None], p_e, torch.tensor([[8] * 4 + [4] * 4]))
+    rule = make_rule("local")
+    assert isinstance(rule, LocalRule)
+    # its confidence is the "o+rule" features' instruction: agents 0-3 say F8, 4-7 say F4
+    confidence = rule.confidence(env)
+    torch.testing.assert_close(confidence, division_features(env, "o+rule")[..., 45:])
+    assert confidence[0].argmax(-1).tolist() == [0] * 4 + [1] * 4
+    # then the confidence communication of pi_f: sum over {i} and its neighbours, argmax
+    phi = aggregate_confidence(confidence, env.obs.neighbours)
+    assert torch.equal(rule(env), pattern_from_confidence(env.tables, phi))
+    bits = rule.cost(env)
+    assert float(bits.up[0]) == 0.0
+    assert float(bits.down[0]) == float(env.obs.neighbours.sum()) * (3 + 1)
+    # with every agent hearing its whole group it gives what the central rule gives
+    place(env, CLUSTERS[None] * 0.1, p_e, torch.full((1, 8), 8))
+    assert bool(env.obs.neighbours[0].sum(-1).eq(7).all())
+    assert torch.equal(rule(env), central_rule(env))
+
+
 def test_o_rule_features_leave_out_heard_agents_of_another_group() -> None:
     env = FMAEnv(num_envs=1)
     far = [[-10.0, 10.0], [-10.0, 0.0], [-10.0, -10.0]]
@@ -355,5 +378,7 @@ def test_make_rule_names() -> None:
     assert make_rule(lf) is lf
     env = FMAEnv(num_envs=1)
     assert make_rule("4")(env).tolist() == [[4] * 8]
-    with pytest.raises(ValueError, match="'ce', 'central', 'lf', 'leader', 'ran', 'random'"):
+    with pytest.raises(
+        ValueError, match="'ce', 'central', 'lf', 'leader', 'local', 'ran', 'random'"
+    ):
         make_rule("centre")

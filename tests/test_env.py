@@ -7,6 +7,7 @@ import torch
 
 from iamappo.common.errors import ConfigError
 from iamappo.env import FMAConfig, FMAEnv
+from iamappo.env.config import TASK_FIELDS, TASKS, task_overrides
 from iamappo.env.core import (
     EVENTS,
     OWN_DIM,
@@ -19,6 +20,7 @@ from iamappo.env.core import (
     initial_state,
     observe,
 )
+from iamappo.env.heuristic import heuristic_action
 from iamappo.hierarchy.rollout import Episode, heuristic_policy, random_policy, rollout
 from iamappo.hierarchy.rules import central_rule, fixed_rule
 
@@ -182,6 +184,27 @@ def test_splitting_by_the_central_rule_avoids_collisions_that_F8_suffers() -> No
     assert split.mean() < 0.2 * held.mean()
 
 
+def test_the_scripted_controller_stays_in_the_area_at_a_one_second_step() -> None:
+    """At 1.2 m per step a slide along the edge's tangent alone grows the radius by l^2 / 2r
+    per step and leaves the area (R -74,000 per episode on 600 episodes); the inward edge
+    correction keeps every agent in, with few collisions, under both readings of the task."""
+    events = {name: EVENTS.index(name) for name in ("collisions", "out_of_area")}
+    for task in ("v2", "mpe-0.1s"):
+        env = FMAEnv(FMAConfig.task(task), num_envs=32, seed=3)
+        episode = rollout(env, heuristic_policy, central_rule, seed=3)
+        totals = episode.event_totals.float().mean(0)
+        assert float(totals[events["out_of_area"]]) == 0.0, task
+        assert float(totals[events["collisions"]]) < 2.0, task
+        tangent_only = rollout(
+            env,
+            lambda e, c: heuristic_action(e.config, e.tables, e.state, c, edge_gain=0.0),
+            central_rule,
+            seed=3,
+        )
+        if task == "v2":
+            assert float(tangent_only.event_totals.float().mean(0)[events["out_of_area"]]) > 100
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu() -> None:
     cpu = FMAEnv(num_envs=4, seed=0)
@@ -323,10 +346,19 @@ def test_a_collision_counts_when_an_agent_passes_the_disc_within_a_step() -> Non
 
 
 def test_task_v2_and_mpe_01s_are_named_configs() -> None:
-    v2 = FMAConfig.task("v2")
+    v2, first = FMAConfig.task("v2"), FMAConfig.task("mpe-0.1s")
+    assert v2 == FMAConfig() and v2.task_name == "v2"  # v2 is the default
     assert (v2.substeps, v2.evasion_radius, v2.template_radii) == (10, 1.8, (0.9, 0.7))
-    assert FMAConfig.task("mpe-0.1s") == FMAConfig()
+    assert (first.substeps, first.evasion_radius, first.template_radii) == (1, 1.2, (1.0, 0.7))
+    assert first.task_name == "mpe-0.1s" and FMAConfig(substeps=5).task_name is None
     assert FMAConfig.task("v2", episode_length=20).episode_length == 20
+    assert task_overrides("mpe-0.1s") == {
+        "env.substeps": 1,
+        "env.evasion_radius": 1.2,
+        "env.template_radii": (1.0, 0.7),
+    }
+    # a named task sets only the fields its name stands for
+    assert all(set(changes) <= set(TASK_FIELDS) for changes in TASKS.values())
     with pytest.raises(ConfigError, match="task 'v3'"):
         FMAConfig.task("v3")
     with pytest.raises(ConfigError, match="substeps"):

@@ -21,6 +21,7 @@ from iamappo.hierarchy.rules import (
     DivisionPolicy,
     LeaderFollowerRule,
     LearnedRule,
+    LocalRule,
     RandomRule,
     division_feature_dim,
 )
@@ -188,6 +189,7 @@ def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
         "IA": LearnedRule,
         "Scripted-CE": CentralRule,
         "Scripted-IL": LearnedRule,
+        "Local": LocalRule,
     }
     assert list(METHODS) == list(kinds)
     env = FMAEnv(ENV, num_envs=3, seed=0)
@@ -201,6 +203,7 @@ def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
         actions[name] = policy(env, env.state.pattern)
     # distilled methods act alike on the same state; fine-tuned ones act as their own pi_s
     torch.testing.assert_close(actions["CE"], actions["IL"])
+    torch.testing.assert_close(actions["CE"], actions["Local"])
     assert not torch.allclose(actions["CE"], actions["AT"])
     assert not torch.allclose(actions["AT"], actions["IA"])
     swapped = dataclasses.replace(artifacts, finetune_ce=at_il, finetune_il=at_ce)

@@ -84,7 +84,12 @@ def easy_run(tmp_path_factory: pytest.TempPathFactory, easy_student: Path) -> Pa
 
 def test_demonstrations_hold_the_central_rules_instructions() -> None:
     demos = collect_demonstrations(EASY, heuristic_policy, episodes=4, seed=2)
-    assert demos.h.shape == (10, 4, 8, 47) and demos.z.shape == (10, 4, 8, 2)
+    assert demos.h.shape == (
+        10,
+        4,
+        8,
+        43,
+    )  # o_i, its slot mask, the pattern (features 'o') and demos.z.shape == (10, 4, 8, 2)
     assert bool((demos.z.sum(-1) == 1).all())  # one-hot
     # the first step is the reset state under seed 2
     env = FMAEnv(EASY, num_envs=4, seed=2)
@@ -134,7 +139,8 @@ def test_imitation_learns_the_central_rule_on_an_easy_dataset(easy_run: Path) ->
     report = read_artifact(easy_run, stage="imitate", kind="division_policy").info
     majority = max(report["share/F8"], report["share/F4"])
     assert 0.2 < report["share/F4"] < 0.8  # both patterns are in the held-out episodes
-    assert report["agreement"] >= 0.9 and report["agreement"] > majority + 0.2
+    # pi_f on the paper's o_i errs on at most a fifth of what always guessing the majority does
+    assert report["agreement"] >= 0.9 and 1 - report["agreement"] <= 0.2 * (1 - majority)
     assert report["agreement/F8"] >= 0.85 and report["agreement/F4"] >= 0.85
     assert 0.0 <= report["lost/pi_f"] <= 1.0
 
@@ -146,7 +152,7 @@ def test_the_division_policy_artifact_round_trips(
     pi_f, record = imitate.load(easy_run, distill_dir=moved)
     assert record.upstream == {"distill": read_artifact(easy_student).identity()}
     assert record.config["episodes"] == 128 and record.env == EASY.to_dict()
-    assert record.network == pi_f.spec() and pi_f.features == "o+rule"
+    assert record.network == pi_f.spec() and pi_f.features == "o"  # the paper's input
     tree, _, epoch = load_checkpoint(latest_checkpoint(easy_run))
     assert epoch == 30
     saved = pi_f.state_dict()
@@ -197,13 +203,13 @@ def test_bad_configs_name_the_field() -> None:
         ImitateConfig.from_dict({"epoch": 3})
 
 
-def test_the_paper_literal_feature_set_round_trips(tmp_path: Path) -> None:
-    config = ImitateConfig(episodes=4, heldout_episodes=2, epochs=1, features="o")
+def test_the_labelled_rule_feature_set_round_trips(tmp_path: Path) -> None:
+    config = ImitateConfig(episodes=4, heldout_episodes=2, epochs=1, features="o+rule")
     student = make_student(tmp_path / "distill", EASY)
     run = imitate.train(config, student, tmp_path / "imitate", progress=False)
     pi_f, record = imitate.load(run)
-    assert pi_f.features == record.network["features"] == "o"
-    assert pi_f.in_dim == division_feature_dim(8, 2, "o") == 43
+    assert pi_f.features == record.network["features"] == "o+rule"
+    assert pi_f.in_dim == division_feature_dim(8, 2, "o+rule") == 47
     env = FMAEnv(EASY, num_envs=2, seed=9)
     assert LearnedRule(pi_f)(env).shape == (2, 8)
 

@@ -242,8 +242,11 @@ def test_a_run_directory_is_not_overwritten_without_resume(tmp_path: Path) -> No
 
 def test_a_tiny_run_on_an_easy_task_improves_the_return(tmp_path: Path) -> None:
     # a pursuer that stands still in the middle of the F8: the swarm must learn to move off it
-    easy = FMAConfig(
-        episode_length=50, adversary_policy="stationary", adversary_init_distance=(0.0, 0.3)
+    easy = FMAConfig.task(
+        "mpe-0.1s",
+        episode_length=50,
+        adversary_policy="stationary",
+        adversary_init_distance=(0.0, 0.3),
     )
     config = MAPPOConfig(
         num_envs=16,

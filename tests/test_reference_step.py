@@ -158,8 +158,10 @@ def _observe(config, p, v, p_e, v_e, pattern):
     }
 
 
-def _rewards(config, p, p_e, pattern):
+def _rewards(config, p, p_e, pattern, near=None):
     """One env's (R_f, R_a, R_e, R_at), (collisions, out_of_area) and per-agent shares.
+
+    ``near``: per agent, whether it came within delta_safe at any substep (None: at the end).
 
     Shares: a group's R_f split evenly among the agents that chose it, R_at evenly among all.
     """
@@ -194,7 +196,8 @@ def _rewards(config, p, p_e, pattern):
             out += 1
             share_a = -min(config.k_a * math.exp(config.alpha * r), config.phi_m)
             r_a += share_a
-        if _norm(q[0] - p_e[0], q[1] - p_e[1]) < config.evasion_radius:
+        within = _norm(q[0] - p_e[0], q[1] - p_e[1]) < config.evasion_radius
+        if within if near is None else near[i]:
             hits += 1
             share_e = -config.k_e
         shares.append([share_f, share_a, share_e, r_at / len(p)])
@@ -212,10 +215,19 @@ def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> 
         out.setdefault(key, []).append(value)
 
     for b in range(len(pattern)):
-        p, v = _agent_physics(config, s["p"][b], s["v"][b], action[b], pattern[b])
-        p_e, v_e = _adversary(config, s["p"][b], s["p_e"][b])
+        p, v, p_e = s["p"][b], s["v"][b], s["p_e"][b]
+        near = [False] * len(p)  # agent within delta_safe of the pursuer after any substep
+        for _ in range(config.substeps):  # the action held, the pursuer chasing each substep
+            p, v, (p_e, v_e) = (
+                *_agent_physics(config, p, v, action[b], pattern[b]),
+                _adversary(config, p, p_e),
+            )
+            near = [
+                hit or _norm(q[0] - p_e[0], q[1] - p_e[1]) < config.evasion_radius
+                for hit, q in zip(near, p, strict=True)
+            ]
         obs = _observe(config, p, v, p_e, v_e, pattern[b])
-        terms, (hits, out_of_area), shares = _rewards(config, p, p_e, pattern[b])
+        terms, (hits, out_of_area), shares = _rewards(config, p, p_e, pattern[b], near)
         total = terms[0] + terms[1] + terms[2]
         lost = sum(sum(row) for row in obs["team_lost"])
         switches = sum(int(c != c0) for c, c0 in zip(pattern[b], s["pattern"][b], strict=True))
@@ -349,9 +361,12 @@ def random_state(seed: int, contacts: bool = False):
 
 CONFIGS = {
     "default": FMAConfig(),
-    "contacts": FMAConfig(contacts=True),
+    "mpe-0.1s": FMAConfig.task("mpe-0.1s"),
+    "contacts": FMAConfig.task("mpe-0.1s", contacts=True),
     "chase_nearest": FMAConfig(adversary_policy="chase_nearest"),
-    "contacts_chase_nearest": FMAConfig(contacts=True, adversary_policy="chase_nearest"),
+    "contacts_chase_nearest": FMAConfig.task(
+        "mpe-0.1s", contacts=True, adversary_policy="chase_nearest"
+    ),
 }
 
 
@@ -374,7 +389,8 @@ def test_step_matches_loop_reference(name: str, seed: int) -> None:
     assert any(r < 0 for r in expected["rewards.formation"])
     assert any(r < 0 for r in expected["rewards.alternative"])
     assert expected["rewards.area"][0] <= -config.phi_m
-    if config.adversary_policy == "chase_center":  # lands on the centre instead of passing it
+    if config.adversary_policy == "chase_center" and config.substeps == 1:  # lands on the centre
+        # instead of passing it
         assert expected["state.p_e"][4] == pytest.approx(state.p[4].double().mean(0).tolist())
 
 
@@ -382,13 +398,13 @@ def test_reference_sees_contacts() -> None:
     """Sanity check of the test itself: contacts change the overlapping envs' velocities."""
     state, action, pattern = random_state(0, contacts=True)
     with_contacts = reference_step(CONFIGS["contacts"], state, action, pattern)
-    without = reference_step(CONFIGS["default"], state, action, pattern)
+    without = reference_step(CONFIGS["mpe-0.1s"], state, action, pattern)
     for b in range(1, B):
         assert with_contacts["state.v"][b] != without["state.v"][b]
 
 
 def test_chase_nearest_tie_takes_lowest_index() -> None:
-    config = CONFIGS["chase_nearest"]
+    config = FMAConfig.task("mpe-0.1s", adversary_policy="chase_nearest")  # one substep
     state, action, pattern = random_state(7)
     p = state.p.clone()
     p[0] = 50.0  # every agent far away ...
@@ -449,8 +465,9 @@ def test_hand_computed_step() -> None:
         no collisions, nothing out of area.
     Per-agent shares: env 2's all-8 group is chosen by agent 0 alone, so agent 0 carries its
     whole R_f; R_at is split evenly (-1.5 each); each colliding agent carries -20 of R_e.
+    (Task mpe-0.1s: one substep, delta_safe 1.2 m, F8 of radius 1 m.)
     """
-    config = FMAConfig()
+    config = FMAConfig.task("mpe-0.1s")
     octagon = _polygon(8, 0.95, 8.0, 0.0)
     squares = _polygon(4, 0.7, -1.5, 0.0) + _polygon(4, 0.7, 1.5, 0.0)
     state = core.FMAState(

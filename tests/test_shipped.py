@@ -25,6 +25,7 @@ def test_every_method_runs_on_the_shipped_policies() -> None:
         "IA",
         "Scripted-CE",
         "Scripted-IL",
+        "Local",
     ]
     assert result.env.episode_length == 200  # the paper preset's task
 

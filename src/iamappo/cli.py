@@ -24,7 +24,7 @@ from iamappo.common.errors import CheckpointError, ConfigError, LockError, Train
 REMOVED_IN = "0.3"
 """The release that drops the deprecated spellings."""
 
-METHOD_NAMES = ("RAN", "CE", "AT", "LF", "IL", "IA", "Scripted-CE", "Scripted-IL")
+METHOD_NAMES = ("RAN", "CE", "AT", "LF", "IL", "IA", "Scripted-CE", "Scripted-IL", "Local")
 """The six methods and the two scripted baselines, in evaluation order
 (``iamappo.evaluation.methods.METHODS``; a test keeps them equal, so that ``--help`` needs no
 torch import)."""
@@ -67,18 +67,27 @@ def stage_config(cls: type, args: argparse.Namespace, flags: Mapping[str, Any]) 
 
 
 def env_config(args: argparse.Namespace) -> Any:
-    """The FMAConfig of ``demo`` and ``comm``: ``key=value`` or ``env.key=value`` overrides."""
+    """The FMAConfig of ``demo`` and ``comm``: ``--task``, then ``key=value`` or
+    ``env.key=value`` overrides."""
     from iamappo.env.config import FMAConfig
 
-    overrides = [pair.removeprefix("env.") for pair in args.overrides]
-    return load_config(FMAConfig, args.config, overrides)
+    task = {key.removeprefix("env."): value for key, value in _task(args).items()}
+    overrides = parse_overrides([pair.removeprefix("env.") for pair in args.overrides])
+    return load_config(FMAConfig, args.config, {**task, **overrides})
+
+
+def _task(args: argparse.Namespace) -> dict[str, Any]:
+    """``env.FIELD`` overrides of ``--task`` (none when it is not given)."""
+    from iamappo.env.config import task_overrides
+
+    return task_overrides(args.task) if args.task else {}
 
 
 def _teacher_config(args: argparse.Namespace) -> Any:
     from iamappo.stages.teacher import TeacherConfig
 
     flags = {"formation": args.formation, "reward": args.reward, "mappo.device": args.device}
-    return stage_config(TeacherConfig, args, flags)
+    return stage_config(TeacherConfig, args, {**_task(args), **flags})
 
 
 def _distill_config(args: argparse.Namespace) -> Any:
@@ -230,7 +239,7 @@ def _reproduce(args: argparse.Namespace) -> None:
     eta = preset(args.preset).eta_minutes()
     took = f"{eta:.0f} min" if eta >= 2 else f"{eta * 60:.0f} s"
     print(f"preset {args.preset}: about {took} on 2 CPU cores, into {out}")
-    report = reproduce(out, args.preset, seed=args.seed, device=args.device)
+    report = reproduce(out, args.preset, seed=args.seed, device=args.device, task=args.task)
     text = (report / "report.md").read_text(encoding="utf-8")
     _, found, rest = text.partition("## The paper's claims")
     if found:
@@ -248,7 +257,7 @@ def _sweep(args: argparse.Namespace) -> None:
         out,
         args.preset,
         args.seeds,
-        overrides=parse_overrides(args.overrides),
+        overrides={**_task(args), **parse_overrides(args.overrides)},
         grid=args.grid,
         address=args.address,
         cpus_per_trial=args.cpus_per_trial,
@@ -281,8 +290,20 @@ def _seeds(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(str(err)) from err
 
 
+def _task_arg(p: argparse.ArgumentParser) -> None:
+    from iamappo.env.config import TASKS
+
+    p.add_argument(
+        "--task",
+        choices=list(TASKS),
+        help="a named reading of the task: v2 (1 s steps; the default) or mpe-0.1s (the first "
+        "reading, 0.1 s steps), see docs/assumptions.md",
+    )
+
+
 def _sweep_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="quick", choices=PRESET_NAMES, help="the preset per seed")
+    _task_arg(p)
     p.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3, 4], help="e.g. 0-4 or 0,2,7")
     p.add_argument(
         "--out", type=_out_dir, metavar="DIR", help="sweep directory (default: runs/sweep-PRESET)"
@@ -703,6 +724,7 @@ def _teacher_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--formation", type=int, choices=FORMATIONS, required=True, help="formation size c"
     )
+    _task_arg(p)
     _stage(p)
     p.add_argument(
         "--reward",
@@ -810,6 +832,7 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
         help="run directory (default: runs/PRESET, or runs/PRESET-seedS)",
     )
     p.add_argument("--seed", type=_seed, default=0, help="seed of every stage")
+    _task_arg(p)
     _device(p, what="every stage trains and evaluates on")
 
 
@@ -902,6 +925,7 @@ def _env_args(episodes: int, out: bool) -> Callable[[argparse.ArgumentParser], N
             help="episodes run in parallel",
         )
         p.add_argument("--seed", type=_seed, default=0, help="seed of the episodes")
+        _task_arg(p)
         _overrides(p, "FMAConfig", "episode_length=100 (or env.episode_length=100)", "key=value")
 
     return arguments

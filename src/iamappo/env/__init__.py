@@ -7,7 +7,7 @@ Reward terms, events and observation slices have names in :mod:`iamappo.env.core
 
 from iamappo.common.errors import ConfigError
 from iamappo.env.adversary import ADVERSARY_POLICIES, register_adversary
-from iamappo.env.config import FMAConfig
+from iamappo.env.config import TASKS, FMAConfig, task_overrides
 from iamappo.env.core import EVENTS, TERMS, Events, FMAState, Observation, RewardTerms, Tables
 from iamappo.env.fma import FMAEnv, StepResult
 from iamappo.env.heuristic import heuristic_action
@@ -15,6 +15,7 @@ from iamappo.env.heuristic import heuristic_action
 __all__ = [
     "ADVERSARY_POLICIES",
     "EVENTS",
+    "TASKS",
     "TERMS",
     "ConfigError",
     "Events",
@@ -27,4 +28,5 @@ __all__ = [
     "Tables",
     "heuristic_action",
     "register_adversary",
+    "task_overrides",
 ]

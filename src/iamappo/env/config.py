@@ -61,7 +61,7 @@ class FMAConfig(ConfigBase):
     """Name of a registered adversary policy (``iamappo.env.ADVERSARY_POLICIES``)."""
     division_intervals: tuple[tuple[float, float], ...] = ((2.8, math.inf), (0.0, 2.8))
     """delta_safe^c = [min, max) (m) of the central division rule, eq. (central control)."""
-    evasion_radius: float = 1.2
+    evasion_radius: float = 1.8
     """delta_safe (m) of the evasion reward: agent i collides iff ||p_i - p_e|| < evasion_radius."""
     k_f: float = 1.0
     """Formation penalty coefficient, eq. (rform)."""
@@ -75,11 +75,11 @@ class FMAConfig(ConfigBase):
     """Exponent rate (1/m) of the target-area penalty k_a * exp(alpha * ||p_i||)."""
     phi_m: float = 100.0
     """Cap on each agent's target-area penalty (our reading of the paper's undefined varphi_m)."""
-    template_radii: tuple[float, ...] = (1.0, 0.7)
+    template_radii: tuple[float, ...] = (0.9, 0.7)
     """Circumradius (m) of each formation's template, a regular c-gon centred at the origin."""
     dt: float = 0.1
     """Integration step (s): one physics substep."""
-    substeps: int = 1
+    substeps: int = 10
     """Physics substeps per env step, the action held for all of them; a step lasts
     ``substeps * dt`` s (:attr:`step_seconds`). 1 is MPE's step (task ``mpe-0.1s``); 10 makes
     the one-second step of task ``v2`` (:data:`TASKS`)."""
@@ -117,6 +117,16 @@ class FMAConfig(ConfigBase):
         if name not in TASKS:
             raise ConfigError(f"task {name!r}: expected one of {sorted(TASKS)}")
         return cls(**{**TASKS[name], **changes})
+
+    @property
+    def task_name(self) -> str | None:
+        """The name of the :data:`TASKS` reading this config follows (its step, evasion radius
+        and templates), or None for a config of its own."""
+        for name, changes in TASKS.items():
+            base = FMAConfig(**changes)
+            if all(getattr(self, key) == getattr(base, key) for key in TASK_FIELDS):
+                return name
+        return None
 
     # ---- derived sizes ----
     @property
@@ -288,14 +298,25 @@ def _number_fields() -> tuple[str, ...]:
 
 
 TASKS: dict[str, dict[str, Any]] = {
-    "mpe-0.1s": {},
-    "v2": {"substeps": 10, "evasion_radius": 1.8, "template_radii": (0.9, 0.7)},
+    "v2": {},
+    "mpe-0.1s": {"substeps": 1, "evasion_radius": 1.2, "template_radii": (1.0, 0.7)},
 }
 """Named readings of the task, as changes to :class:`FMAConfig`'s defaults.
 
-``mpe-0.1s``: one 0.1 s MPE step per env step, delta_safe 1.2 m, F8 of circumradius 1.0 m (the
-first reading, the defaults). ``v2``: a one-second step of 10 physics substeps, so that the
-paper's gamma = 0.8 looks about 5 s ahead; delta_safe 1.8 m and F8 0.9 m, so that an F8
+``v2`` (the defaults): a one-second step of 10 physics substeps, so that the paper's
+gamma = 0.8 looks about 5 s ahead; delta_safe 1.8 m and F8 0.9 m, so that an F8
 stretched by phi_f cannot enclose the pursuer (0.9 + 0.75 < 1.8) while its agents are still
-clear when the central rule splits at 2.8 m (0.9 + 1.8 < 2.8). See docs/assumptions.md.
+clear when the central rule splits at 2.8 m (0.9 + 1.8 < 2.8). ``mpe-0.1s``: the first
+reading, kept for comparison: one 0.1 s MPE step per env step, delta_safe 1.2 m, F8 of
+circumradius 1.0 m. See docs/assumptions.md.
 """
+
+TASK_FIELDS = ("substeps", "evasion_radius", "template_radii")
+"""The fields a named task of :data:`TASKS` sets."""
+
+
+def task_overrides(name: str) -> dict[str, Any]:
+    """``{"env.FIELD": value}`` for the fields that task ``name`` sets, for a stage config or a
+    preset (``Preset.override``); ConfigError naming the valid tasks otherwise."""
+    config = FMAConfig.task(name)
+    return {f"env.{key}": getattr(config, key) for key in TASK_FIELDS}

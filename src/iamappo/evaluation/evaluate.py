@@ -6,7 +6,7 @@ method starts from the same E initial states. The env configuration is the stude
 ``env`` of the distill stage's record). Per method the per-episode returns, event counts and
 bits are kept (:class:`MethodResult`), and :meth:`MethodResult.metrics` reduces them to the
 fields of :data:`METRIC_FIELDS`. :func:`write` stores ``metrics.json`` (schema ``iamappo-metrics``,
-version 2, checked by :func:`validate_metrics`), ``metrics.csv`` and ``metrics.md``, and the
+version 3, checked by :func:`validate_metrics`), ``metrics.csv`` and ``metrics.md``, and the
 stage's ``artifact.json`` binding the evaluation's config (episodes, seed, methods) and the
 identities of the artifacts it ran to the sha256 of those files; the schema is documented in
 ``docs/evaluation.md``.
@@ -42,7 +42,7 @@ from iamappo.stages import distill
 
 STAGE = "evaluate"
 SCHEMA = "iamappo-metrics"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 ARTIFACT_FIELDS = ("distill", "imitate", "finetune_ce", "finetune_il")
 FILES = ("metrics.json", "metrics.csv", "metrics.md")
 
@@ -62,6 +62,11 @@ METRIC_FIELDS: dict[str, str] = {
     "disconnections": "teammate pairs beyond delta_com, summed over steps, per episode",
     "out_of_area": "agent-steps outside the target area per episode",
     "switches": "formation switches per episode",
+    "formation_ok": "share of steps on which every group is within phi_f of its template (R_f = 0)",
+    "split_share": "share of steps on which some agent holds a pattern other than the largest",
+    "mixed_share": "share of steps on which the agents do not all hold the same pattern",
+    "R_at_per_split_step": "mean R_at on the split steps (R_at = 0 when united); R_at per "
+    "episode = steps * split_share * R_at_per_split_step",
     "comm_up_kB": "up-link kB per episode (1 kB = 1000 B)",
     "comm_down_kB": "down-link kB per episode",
     "comm_overall_kB": "up + down kB per episode",
@@ -70,6 +75,7 @@ METRIC_FIELDS: dict[str, str] = {
 """Per-method numeric fields of ``metrics.json`` and ``metrics.csv``, with their meaning."""
 
 _NON_NEGATIVE = ("collisions", "disconnections", "out_of_area", "switches", "wall_time_s")
+_SHARES = ("formation_ok", "split_share", "mixed_share")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +88,7 @@ class MethodResult:
     communication: comm.Bits  # up, down: [E] float64 per-episode bits of the division rule
     steps: int  # T, steps per episode
     wall_time_s: float  # env construction and rollout
+    shares: torch.Tensor  # [E, 3] float64 per-episode shares of steps, named by _SHARES
 
     def metrics(self) -> dict[str, float | str]:
         """The fields of :data:`TEXT_FIELDS` and :data:`METRIC_FIELDS` for this method."""
@@ -102,6 +109,11 @@ class MethodResult:
         out |= {name: means[name] for name in TERMS}
         events = self.events.mean(0)
         out |= {name: float(events[k]) for k, name in enumerate(EVENTS)}
+        shares = self.shares.mean(0)
+        out |= {name: float(shares[k]) for k, name in enumerate(_SHARES)}
+        split_steps = float((self.shares[:, _SHARES.index("split_share")] * self.steps).sum())
+        r_at = float(self.returns[:, Episode.REWARD_NAMES.index("R_at")].sum())
+        out["R_at_per_split_step"] = r_at / split_steps if split_steps > 0 else 0.0
         out["comm_up_kB"] = float(kb.up.mean())
         out["comm_down_kB"] = float(kb.down.mean())
         out["comm_overall_kB"] = float(kb.total.mean())
@@ -134,6 +146,16 @@ class EvaluationResult:
         }
 
 
+def step_shares(episode: Episode, env_config: FMAConfig) -> torch.Tensor:
+    """``[B, 3]``: per episode, the shares of steps with R_f = 0, with the swarm split (some
+    agent holds a pattern other than the largest formation) and with mixed patterns."""
+    ok = episode.reward_of("R_f") == 0  # [T, B]
+    pattern = episode.pattern  # [T, B, N]
+    split = (pattern != max(env_config.formations)).any(-1)
+    mixed = pattern.amin(-1) != pattern.amax(-1)
+    return torch.stack([ok, split, mixed], -1).double().mean(0)
+
+
 def measure(
     m: Method,
     env_config: FMAConfig,
@@ -158,6 +180,7 @@ def measure(
         communication=comm.Bits(up=bits.up.to("cpu"), down=bits.down.to("cpu")),
         steps=env_config.episode_length,
         wall_time_s=wall,
+        shares=step_shares(episode, env_config).to("cpu", torch.float64),
     )
 
 
@@ -290,7 +313,7 @@ def metrics_markdown(doc: Mapping[str, Any]) -> str:
 
 
 def validate_metrics(doc: Any) -> None:
-    """Check a loaded ``metrics.json`` against schema ``iamappo-metrics`` version 2.
+    """Check a loaded ``metrics.json`` against schema ``iamappo-metrics`` version 3.
 
     Raises ValueError naming the offending key (e.g. ``methods.CE.R_per_episode_ci95``) if a
     required key is missing, a value has the wrong type, a number is not finite, a CI half-width,
@@ -352,6 +375,8 @@ def _validate_method(name: str, row: Any) -> None:
         _expect(math.isfinite(value), where, f"is {value}: must be finite")
         if key.endswith("_ci95") or key.startswith("comm_") or key in _NON_NEGATIVE:
             _expect(value >= 0, where, f"is {value}: must be >= 0")
+        if key in _SHARES:
+            _expect(0 <= value <= 1, where, f"is {value}: a share must be in [0, 1]")
 
 
 def _expect(ok: bool, key: str, problem: str) -> None:

@@ -15,6 +15,11 @@ and the two baselines a learned method must beat, the scripted controller of
 
     Scripted-CE  central rule pi_f*  + the scripted controller
     Scripted-IL  imitated pi_f       + the scripted controller
+
+and the baseline of pi_f, what imitation learning adds beside IL:
+
+    Local        the central rule at each agent's own estimate of beta (no network, the
+                 communication of pi_f) + distilled pi_s
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ class Method:
     """A method's parts by name: its division rule and which pi_s it acts with."""
 
     name: str
-    rule: str  # the division rule: "ran", "ce", "lf" or "il" (pi_f)
+    rule: str  # the division rule: "ran", "ce", "lf", "local" or "il" (pi_f)
     policy: str  # what acts: "scripted", or the pi_s artifact "distill", "finetune_ce", ...
     paper_row: str  # its row in the paper's Table III ("-": none)
 
@@ -49,6 +54,7 @@ METHODS: dict[str, Method] = {
         Method("IA", "il", "finetune_il", "IA-MAPPO"),
         Method("Scripted-CE", "ce", "scripted", "-"),
         Method("Scripted-IL", "il", "scripted", "-"),
+        Method("Local", "local", "distill", "-"),
     )
 }
 PAPER_METHODS = ("RAN", "CE", "AT", "LF", "IL", "IA")

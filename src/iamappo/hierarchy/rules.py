@@ -8,7 +8,9 @@ bits ``[B]`` that the decision of this step costs (paper section II-B). The rule
 - :class:`LeaderFollowerRule`, pi_f*' (LF): agent 0 runs the central rule on what it hears;
 - :data:`random_rule` (RAN) and :func:`fixed_rule`;
 - :class:`LearnedRule`, pi_f (IL/IA): each agent's :class:`DivisionPolicy` gives a confidence
-  z_i, broadcast to its neighbours, aggregated (:func:`aggregate_confidence`) and argmaxed.
+  z_i, broadcast to its neighbours, aggregated (:func:`aggregate_confidence`) and argmaxed;
+- :class:`LocalRule`: the same communication, with z_i the central rule at agent i's own
+  estimate of beta (no network), the baseline of pi_f.
 """
 
 from __future__ import annotations
@@ -208,9 +210,9 @@ class FunctionRule(DivisionRule):
 
 # ---- the decentralised rule pi_f ----
 FEATURE_SETS = ("o", "o+rule")
-"""pi_f's input sets: ``"o"`` is o_i, its slot mask and the current pattern (closest to the paper's
-h_i = o_i); ``"o+rule"`` (the default) adds K + 2 numbers computed from those: the central rule
-applied to what agent i hears (see :func:`local_beta`)."""
+"""pi_f's input sets: ``"o"`` (the default) is o_i, its slot mask and the current pattern (the
+paper's h_i = o_i); ``"o+rule"`` (a labelled variant) adds K + 2 numbers computed from those:
+the central rule applied to what agent i hears (see :func:`local_beta`)."""
 
 
 def _check_features(features: str) -> None:
@@ -239,7 +241,7 @@ def local_beta(env: FMAEnv) -> torch.Tensor:
     return torch.cat([beta, count / member.sum(-1, keepdim=True).to(dtype)], dim=-1)
 
 
-def division_features(env: FMAEnv, features: str = "o+rule") -> torch.Tensor:
+def division_features(env: FMAEnv, features: str = "o") -> torch.Tensor:
     """pi_f's input h_i ``[B, N, division_feature_dim(N, K, features)]`` for the env's state.
 
     ``"o"``: o_i (``obs.local``), its slot mask as 0/1, and a one-hot of the pattern agent i holds
@@ -262,7 +264,7 @@ def division_features(env: FMAEnv, features: str = "o+rule") -> torch.Tensor:
     return torch.cat(parts, dim=-1)
 
 
-def division_feature_dim(num_agents: int, num_formations: int, features: str = "o+rule") -> int:
+def division_feature_dim(num_agents: int, num_formations: int, features: str = "o") -> int:
     """Width of :func:`division_features` for N agents, K formations and a feature set: o_i,
     one mask entry per other agent, the pattern's one-hot, and for ``"o+rule"`` the estimate
     (beta_i, share heard) and its one-hot instruction."""
@@ -299,7 +301,7 @@ class DivisionPolicy(nn.Module):
         in_dim: int,
         num_formations: int,
         hidden: Sequence[int],
-        features: str = "o+rule",
+        features: str = "o",
     ) -> None:
         super().__init__()
         _check_features(features)
@@ -342,15 +344,32 @@ class DivisionPolicy(nn.Module):
         return pi_f
 
 
-class LearnedRule(DivisionRule):
-    """pi_f (IL/IA-MAPPO): confidence, communication, aggregation, argmax; no central node.
+class ConfidenceRule(DivisionRule):
+    """A decentralised rule: every agent's confidence hat z_i, communication, aggregation and
+    argmax; no central node.
 
-    Each step every agent computes hat z_i = pi_f(h_i), broadcasts it to its neighbours xi_i
-    (``env.obs.neighbours``), sums what it holds (:func:`aggregate_confidence`) and takes
+    Each step every agent computes hat z_i (:meth:`confidence`), broadcasts it to its neighbours
+    xi_i (``env.obs.neighbours``), sums what it holds (:func:`aggregate_confidence`) and takes
     c# = argmax phi_i (ties: first). Its teammates under c# come from ``env.observe_team``.
     Cost per step: up 0, down sum_i |xi_i(t)| * (Omega_s + Omega_z) from the neighbour sets at
     decision time.
     """
+
+    @abc.abstractmethod
+    def confidence(self, env: FMAEnv) -> torch.Tensor:
+        """hat z ``[B, N, K]`` of every agent for the env's current observation."""
+
+    def __call__(self, env: FMAEnv) -> torch.Tensor:
+        phi = aggregate_confidence(self.confidence(env), env.obs.neighbours)
+        return pattern_from_confidence(env.tables, phi)
+
+    def cost(self, env: FMAEnv) -> comm.Bits:
+        return comm.decentralized(env.obs.neighbours.sum(-1), self.sizes)
+
+
+class LearnedRule(ConfidenceRule):
+    """pi_f (IL/IA-MAPPO): hat z_i = pi_f(h_i), then the communication of
+    :class:`ConfidenceRule`."""
 
     def __init__(self, policy: DivisionPolicy, sizes: comm.MessageSizes = PAPER_SIZES) -> None:
         super().__init__(sizes)
@@ -371,21 +390,24 @@ class LearnedRule(DivisionRule):
         with torch.no_grad():
             return self.policy(h)
 
-    def __call__(self, env: FMAEnv) -> torch.Tensor:
-        phi = aggregate_confidence(self.confidence(env), env.obs.neighbours)
-        return pattern_from_confidence(env.tables, phi)
 
-    def cost(self, env: FMAEnv) -> comm.Bits:
-        return comm.decentralized(env.obs.neighbours.sum(-1), self.sizes)
+class LocalRule(ConfidenceRule):
+    """The central rule at each agent's own estimate of beta (:func:`local_beta`), with no
+    network: hat z_i is the rule's one-hot instruction there, then the communication of
+    :class:`ConfidenceRule`. The baseline that shows what imitation learning adds to pi_f."""
+
+    def confidence(self, env: FMAEnv) -> torch.Tensor:
+        return instruction_from_beta(env.tables, local_beta(env)[..., 0])
 
 
 # ---- by name ----
-RULE_NAMES = ("ce", "central", "lf", "leader", "ran", "random")
+RULE_NAMES = ("ce", "central", "lf", "leader", "local", "ran", "random")
 
 
 def make_rule(name: str | int | DivisionRule | DivisionPolicy | Callable) -> DivisionRule:
     """A division rule by name: ``"ce"``/``"central"`` (pi_f*), ``"lf"``/``"leader"`` (pi_f*',
-    a new rule object), ``"ran"``/``"random"``, a formation size (fixed), a
+    a new rule object), ``"local"`` (:class:`LocalRule`), ``"ran"``/``"random"``, a formation
+    size (fixed), a
     :class:`DivisionPolicy` (pi_f), a :class:`DivisionRule`, or a plain callable
     ``env -> pattern [B, N]`` (wrapped; its cost is unknown, NaN)."""
     if isinstance(name, DivisionRule):
@@ -399,6 +421,8 @@ def make_rule(name: str | int | DivisionRule | DivisionPolicy | Callable) -> Div
         return central_rule
     if key in ("lf", "leader"):
         return LeaderFollowerRule()
+    if key == "local":
+        return LocalRule()
     if key in ("ran", "random"):
         return random_rule
     if (isinstance(key, int) and not isinstance(key, bool)) or (

@@ -33,6 +33,7 @@ from iamappo.common.errors import CheckpointError, ConfigError, ConfigMismatchEr
 from iamappo.common.files import write_atomic
 from iamappo.common.lock import clear, holding
 from iamappo.common.run import remove_leftovers
+from iamappo.env.config import task_overrides
 from iamappo.evaluation.evaluate import evaluate_methods, evaluation_config, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
@@ -255,10 +256,13 @@ def reproduce(
     seed: int = 0,
     progress: bool = True,
     device: str = "cpu",
+    task: str | None = None,
 ) -> Path:
-    """Run (or resume) every stage of preset ``preset_name`` under ``root``; returns
-    ``root/report``."""
+    """Run (or resume) every stage of preset ``preset_name`` under ``root``, on the named
+    ``task`` of ``iamappo.env.TASKS`` (None: the preset's); returns ``root/report``."""
     chosen = preset(preset_name).with_seed(seed)
+    if task is not None:
+        chosen = chosen.override(task_overrides(task))
     return Pipeline(root, chosen, progress=progress, device=device).run()["report"]
 
 

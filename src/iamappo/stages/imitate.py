@@ -73,10 +73,10 @@ class ImitateConfig(ConfigBase):
     """Adam learning rate."""
     hidden_sizes: tuple[int, ...] = (64, 64)
     """Hidden widths of pi_f's MLP."""
-    features: str = "o+rule"
+    features: str = "o"
     """pi_f's input set (:data:`~iamappo.hierarchy.rules.FEATURE_SETS`): ``"o"`` is o_i with its
-    slot mask and current pattern (closest to the paper's h_i = o_i); ``"o+rule"`` adds the
-    central rule applied to what agent i hears."""
+    slot mask and current pattern (the paper's h_i = o_i); ``"o+rule"``, a labelled variant,
+    adds the central rule applied to what agent i hears."""
     seed: int = 0
     """Seed of the training episodes (held-out: seed + 1), pi_f's init and the minibatch order."""
     device: str = "cpu"
@@ -117,7 +117,7 @@ def collect_demonstrations(
     episodes: int,
     seed: int,
     device: str = "cpu",
-    features: str = "o+rule",
+    features: str = "o",
 ) -> Demonstrations:
     """Run ``episodes`` CE-MAPPO episodes in one batch: pi_f* decides, ``policy`` acts.
 
