@@ -17,6 +17,7 @@ from iamappo.evaluation.aggregate import (
     Cell,
     aggregate,
     aggregate_cell,
+    bars,
     find_cells,
     probability_of_improvement,
     validate_aggregate,
@@ -165,10 +166,47 @@ def test_aggregate_writes_a_valid_document_and_the_per_seed_table(sweep_dir: Pat
     text = (out / "aggregate.md").read_text()
     assert "| CE | -100.0 | -120.0 | -90.0 | -110.0 | -400.0 |" in text
     assert "seeds alone" in text and "deterministic" in text
+    # seed 4's CE (-400) is more than twice the median seed's penalty (-110)
+    assert (
+        "| No collapsed seed: every seed's CE-MAPPO penalty within 2x of the median seed's | "
+        "median -110.0, worst -400.0 | **does not hold** |" in text
+    )
     for png in ("fig3_iqm_default.png", "curves_default.png"):
         assert (out / png).stat().st_size > 1000
     again = aggregate(sweep_dir, out_dir=sweep_dir / "again", reps=300)
     assert (again / "aggregate.json").read_text() == (out / "aggregate.json").read_text()
+
+
+def test_the_bars_read_the_median_seed() -> None:
+    def seeds(*values: float) -> np.ndarray:
+        return np.array(values, dtype=np.float64)
+
+    per_seed = {
+        # IA: R_f = 0 on 70, 80, 81, 90, 95 % of steps -> the median seed has 81 %
+        "IA": {
+            "R_per_episode": seeds(-1, -1, -1, -1, -1),
+            "formation_ok": seeds(0.95, 0.7, 0.81, 0.9, 0.8),
+            "out_of_area": seeds(0.0, 0.5, 9.0, 1.0, 30.0),  # median 1.0: holds
+        },
+        "AT": {
+            "R_per_episode": seeds(-1, -1, -1, -1, -1),
+            "formation_ok": seeds(0, 0, 0, 0, 0),
+            "out_of_area": seeds(0.0, 1.5, 2.0, 1.01, 0.0),  # median 1.01: fails
+        },
+        # CE: median -100; the worst seed -201 is more than twice the median's penalty
+        "CE": {
+            "R_per_episode": seeds(-90, -100, -201, -110, -95),
+            "formation_ok": seeds(0, 0, 0, 0, 0),
+            "out_of_area": seeds(0, 0, 0, 0, 0),
+        },
+    }
+    got = {b["text"].split(":")[0].split(" out")[0]: b for b in bars(per_seed)}
+    assert got["Well-formed"]["holds"] is True and "median 81.0%" in got["Well-formed"]["numbers"]
+    assert got["IA-MAPPO"]["holds"] is True and got["AT-MAPPO"]["holds"] is False
+    assert got["No collapsed seed"]["holds"] is False
+    per_seed["CE"]["R_per_episode"][2] = -200.0  # exactly 2x: not collapsed
+    assert bars(per_seed)[-1]["holds"] is True
+    assert bars({}) == []
 
 
 def test_a_seed_without_evaluation_is_listed_and_one_seed_is_refused(

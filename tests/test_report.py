@@ -51,6 +51,9 @@ def summary(r: float, comm_kb: float, up_kb: float = 0.0) -> dict[str, float]:
         "comm_up_kB": up_kb,
         "comm_down_kB": comm_kb - up_kb,
         "comm_overall_kB": comm_kb,
+        "formation_ok": 0.7,
+        "split_share": 0.4,
+        "R_at_per_split_step": -10.0 / (0.4 * 200),
     }
 
 
@@ -63,6 +66,7 @@ PAPERLIKE = {
     "IA": summary(-870, 4.8),
     "Scripted-CE": summary(-900, 14.6, 14.4),
     "Scripted-IL": summary(-1900, 4.6),
+    "Local": summary(-1000, 4.7),
 }
 
 
@@ -73,7 +77,7 @@ def verdicts(methods, r_at=None) -> dict[str, bool | None]:
 def test_claims_hold_on_a_paperlike_outcome() -> None:
     got = verdicts(PAPERLIKE, {"CE": (-150.0, -100.0), "IL": (-60.0, -40.0)})
     assert all(got.values()), got
-    assert len(got) == 12
+    assert len(got) == 13
 
 
 def test_each_claim_can_fail() -> None:
@@ -95,6 +99,9 @@ def test_each_claim_can_fail() -> None:
     assert got[pays.format("CE", "central rule")] is False
     assert got[pays.format("AT", "central rule")] is False
     assert got[pays.format("IA", "same pi_f")] is True  # -881 against Scripted-IL's -1900
+    adds = next(text for text in got if text.startswith("What imitation adds"))
+    assert got[adds] is True  # IL -700 against Local's -1000
+    assert verdicts(dict(bad, Local=summary(-699, 4.7)))[adds] is False
     # exactly at 10 %: still within
     edge = dict(PAPERLIKE, IA=summary(-880, 4.8))
     assert verdicts(edge)["IA-MAPPO within 10 % of CE-MAPPO"] is True

@@ -48,12 +48,21 @@ INSTALL = (
     "pip install 'iamappo[sweep]' (in a checkout: pip install -c constraints-cpu.txt -e '.[sweep]')"
 )
 SCHEMA = "iamappo-aggregate"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 SWEEP_FILE = "sweep.json"
 REPS = 5000
 """Bootstrap replications (rliable's default is 50,000; 5,000 puts the CI bounds within about
 0.01 of it on five seeds, at a tenth of the time)."""
-METRICS = ("R_per_episode", "R_per_step", *TERMS, *EVENTS, "comm_overall_kB")
+METRICS = (
+    "R_per_episode",
+    "R_per_step",
+    *TERMS,
+    *EVENTS,
+    "comm_overall_kB",
+    "formation_ok",
+    "split_share",
+    "R_at_per_split_step",
+)
 """The per-method metrics aggregated over seeds."""
 EVAL_MODE = "deterministic (each policy's mean action)"
 CURVES = {
@@ -328,7 +337,61 @@ def _aggregate_cell(cell: Cell, boot: _Bootstrap) -> dict[str, Any]:
         "methods": methods,
         "per_seed": per_seed,
         "claims": claims,
+        "bars": bars({n: {m: scores(n, m)[:, 0] for m in BAR_METRICS} for n in names}),
     }
+
+
+BAR_METRICS = ("R_per_episode", "formation_ok", "out_of_area")
+"""The per-seed metrics :func:`bars` reads."""
+
+
+def bars(per_seed: Mapping[str, Mapping[str, np.ndarray]]) -> list[dict[str, Any]]:
+    """The bars that are not comparisons, from each method's per-seed ``BAR_METRICS``:
+
+    - well-formed: IA-MAPPO has R_f = 0 on at least 80 % of steps in the median seed;
+    - AT- and IA-MAPPO are out of the area on at most 1 agent-step per episode, median seed;
+    - no collapsed seed: every seed's CE-MAPPO penalty is within 2x of the median seed's.
+
+    Each is ``{"text", "holds", "numbers"}``; a bar whose method is missing is left out.
+    """
+    out = []
+
+    def values(name: str, metric: str) -> str:
+        return ", ".join(f"{v:.2f}" for v in per_seed[name][metric])
+
+    if "IA" in per_seed:
+        ok = float(np.median(per_seed["IA"]["formation_ok"]))
+        out.append(
+            {
+                "text": "Well-formed: IA-MAPPO has R_f = 0 on >= 80 % of steps (median seed)",
+                "holds": ok >= 0.8,
+                "numbers": f"median {ok:.1%}; per seed {values('IA', 'formation_ok')}",
+            }
+        )
+    for name in ("AT", "IA"):
+        if name in per_seed:
+            out_of_area = float(np.median(per_seed[name]["out_of_area"]))
+            out.append(
+                {
+                    "text": f"{name}-MAPPO out of the area on <= 1 agent-step per episode "
+                    "(median seed)",
+                    "holds": out_of_area <= 1.0,
+                    "numbers": f"median {out_of_area:.2f}; per seed {values(name, 'out_of_area')}",
+                }
+            )
+    if "CE" in per_seed:
+        r = per_seed["CE"]["R_per_episode"]
+        median = float(np.median(r))
+        worst = float(r.min())
+        out.append(
+            {
+                "text": "No collapsed seed: every seed's CE-MAPPO penalty within 2x of the "
+                "median seed's",
+                "holds": worst >= 2 * median,
+                "numbers": f"median {median:.1f}, worst {worst:.1f}",
+            }
+        )
+    return out
 
 
 def aggregate(
@@ -384,8 +447,15 @@ def validate_aggregate(doc: Any) -> None:
     expect(isinstance(doc["cells"], dict) and doc["cells"], "cells", "must be a non-empty object")
     for name, cell in doc["cells"].items():
         at = f"cells.{name}"
-        for key in ("seeds", "missing_seeds", "episodes", "methods", "per_seed", "claims"):
+        for key in ("seeds", "missing_seeds", "episodes", "methods", "per_seed", "claims", "bars"):
             expect(key in cell, f"{at}.{key}", "is missing")
+        for k, bar in enumerate(cell["bars"]):
+            where = f"{at}.bars[{k}]"
+            expect(isinstance(bar, dict), where, "must be an object")
+            for key, kind in (("text", str), ("holds", bool), ("numbers", str)):
+                expect(
+                    isinstance(bar.get(key), kind), f"{where}.{key}", f"must be a {kind.__name__}"
+                )
         expect(len(cell["seeds"]) >= 2, f"{at}.seeds", "must list at least 2 seeds")
         for method, metrics in cell["methods"].items():
             expect(method in METHODS, f"{at}.methods.{method}", "is not a method")
@@ -507,11 +577,17 @@ def aggregate_markdown(doc: Mapping[str, Any], figures: Mapping[str, Sequence[Pa
                 f"| {c['text']} | {c['numbers']} | {c['poi']:.2f} [{lo:.2f}, {hi:.2f}] | "
                 f"{c['seeds_holding']}/{c['seeds']} | {word[c['holds']]} |"
             )
+        if cell["bars"]:
+            lines += ["", "| bar | ours | verdict |", "|---|---|---|"]
+            lines += [
+                f"| {b['text']} | {b['numbers']} | {word[b['holds']]} |" for b in cell["bars"]
+            ]
         lines += [
             "",
             "| method | R/episode IQM [95 % CI] | mean [95 % CI] | collisions IQM "
-            "| out of area IQM | switches IQM | kB/episode IQM |",
-            "|---|---|---|---|---|---|---|",
+            "| out of area IQM | switches IQM | R_f = 0 IQM | split IQM | R_at per split step "
+            "IQM | kB/episode IQM |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for method, m in cell["methods"].items():
             r = m["R_per_episode"]
@@ -519,6 +595,8 @@ def aggregate_markdown(doc: Mapping[str, Any], figures: Mapping[str, Sequence[Pa
                 f"{r['iqm']:.1f} [{r['iqm_ci95'][0]:.1f}, {r['iqm_ci95'][1]:.1f}]",
                 f"{r['mean']:.1f} [{r['mean_ci95'][0]:.1f}, {r['mean_ci95'][1]:.1f}]",
                 *(f"{m[k]['iqm']:.2f}" for k in ("collisions", "out_of_area", "switches")),
+                *(f"{m[k]['iqm']:.0%}" for k in ("formation_ok", "split_share")),
+                f"{m['R_at_per_split_step']['iqm']:.2f}",
                 f"{m['comm_overall_kB']['iqm']:.2f}",
             ]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")

@@ -85,6 +85,13 @@ PAIR_CLAIMS = (
         "Scripted-IL",
         "better",
     ),
+    PairClaim(
+        "What imitation adds: IL beats the central rule at each agent's own estimate of beta "
+        "(Local, no network)",
+        "IL",
+        "Local",
+        "better",
+    ),
 )
 """The paper's claims (and the learning-pays claims) that compare two methods."""
 
@@ -208,16 +215,26 @@ def communication_markdown(methods: Mapping[str, Summary]) -> str:
     return table_iii(rows)
 
 
+SHARES = ("formation_ok", "split_share")
+
+
 def methods_markdown(methods: Mapping[str, Summary]) -> str:
-    """Per-method R (± 95 % CI), terms and events per episode."""
+    """Per-method R (± 95 % CI), terms and events per episode, the shares of steps well-formed
+    (R_f = 0) and split, and R_at per split step."""
     keys = (*TERMS, *EVENTS)
-    head = "| method | R per episode | R per step | " + " | ".join(keys) + " |"
-    lines = [head, "|---" * (3 + len(keys)) + "|"]
+    head = (
+        "| method | R per episode | R per step | "
+        + " | ".join(keys)
+        + " | R_f = 0 | split | R_at per split step |"
+    )
+    lines = [head, "|---" * (6 + len(keys)) + "|"]
     for name, m in methods.items():
         cells = [
             f"{m['R_per_episode']:.1f} ± {m['R_per_episode_ci95']:.1f}",
             f"{m['R_per_step']:.3f} ± {m['R_per_step_ci95']:.3f}",
             *(f"{m[k]:.1f}" for k in keys),
+            *(f"{m[k]:.0%}" for k in SHARES),
+            f"{m['R_at_per_split_step']:.2f}",
         ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -310,6 +327,12 @@ better.
 ![Fig. 3](fig3_returns.png)
 
 {methods}
+
+"R_f = 0": the share of steps on which every group is within φ_f of its template (the swarm is
+well-formed). "split": the share of steps on which some agent holds F4; R_at per episode is
+T · split · "R_at per split step". "Local" is the central rule at each agent's own estimate of
+β, with π_f's communication and no network: what imitation learning adds to π_f is IL's
+margin over it.
 
 ## Events (Fig. 4a)
 
