@@ -253,13 +253,15 @@ def contact_forces(config: FMAConfig, p: torch.Tensor) -> torch.Tensor:
 def physics_step(
     config: FMAConfig, tables: Tables, state: FMAState, action: torch.Tensor, kidx: torch.Tensor
 ) -> tuple[torch.Tensor, ...]:
-    """Move agents (MPE integration) and the adversary for one dt; returns (p, v, p_e, v_e)."""
+    """Move agents (MPE integration) and the adversary for one env step of ``config.substeps``
+    substeps, the action held; returns (p, v, p_e, v_e, closest_sq), ``closest_sq [B, N]`` each
+    agent's smallest squared distance to the adversary at the end of any substep."""
     force = action.clamp(-1.0, 1.0) * config.accel_gain  # [B, N, 2]
     v_max = tables.max_speed[kidx].unsqueeze(-1)  # [B, N, 1], each agent's own pattern
-    return substep(config, state.p, state.v, state.p_e, force, v_max)
+    return integrate(config, state.p, state.v, state.p_e, force, v_max)
 
 
-def substep(
+def integrate(
     config: FMAConfig,
     p: torch.Tensor,
     v: torch.Tensor,
@@ -267,20 +269,36 @@ def substep(
     force: torch.Tensor,
     v_max: torch.Tensor,
 ) -> tuple[torch.Tensor, ...]:
-    """One dt of MPE integration under the held ``force [B, N, 2]`` (N) and speed limits
-    ``v_max [B, N, 1]`` (m/s), and of the adversary; returns (p, v, p_e, v_e)."""
-    if config.contacts:
-        force = force + contact_forces(config, p)
-    v = v * (1.0 - config.damping) + force / config.mass * config.dt
-    speed = norm(v, keepdim=True)
-    v = torch.where(speed > v_max, v / speed.clamp_min(1e-12) * v_max, v)
-    moved = p + v * config.dt
-    # adversary: simultaneous move toward the point its policy picks, without overshoot
-    heading = ADVERSARY_POLICIES[config.adversary_policy](p, p_e) - p_e
-    gap = norm(heading, keepdim=True)
-    travel = gap.clamp(max=config.adversary_speed * config.dt)
-    v_e = heading / gap.clamp_min(1e-12) * travel / config.dt
-    return moved, v, p_e + v_e * config.dt, v_e
+    """``config.substeps`` substeps of dt of MPE integration under the held ``force [B, N, 2]``
+    (N) and speed limits ``v_max [B, N, 1]`` (m/s), and of the adversary; returns (p, v, p_e,
+    v_e, closest_sq). The inputs are not modified.
+
+    Each substep: v <- v (1 - damping) + force / m dt (plus contact forces), the speed clipped
+    to v_max, p <- p + v dt; the adversary moves simultaneously (from the pre-substep positions)
+    toward the point its policy picks, at most adversary_speed dt, without overshoot. Only
+    positions and velocities move between substeps; the work is done in place on copies.
+    """
+    keep, dt = 1.0 - config.damping, config.dt
+    held = force * (dt / config.mass)
+    reach = config.adversary_speed * dt
+    target = ADVERSARY_POLICIES[config.adversary_policy]
+    p, v = p.clone(), v.clone()
+    move = torch.zeros_like(p_e)
+    closest = None
+    for _ in range(config.substeps):
+        heading = target(p, p_e) - p_e  # from the pre-substep positions
+        v.mul_(keep).add_(held)
+        if config.contacts:
+            v.add_(contact_forces(config, p), alpha=dt / config.mass)
+        v.mul_(torch.clamp(v_max / v.square().sum(-1, keepdim=True).sqrt_(), max=1.0))
+        p.add_(v, alpha=dt)
+        gap = heading.square().sum(-1, keepdim=True).sqrt_()
+        move = heading * torch.clamp(reach / gap, max=1.0)  # no overshoot; 0 when on target
+        p_e = p_e + move
+        distance = (p - p_e.unsqueeze(1)).square_().sum(-1)
+        closest = distance if closest is None else torch.minimum(closest, distance, out=closest)
+    v_e = move / dt
+    return p, v, p_e, v_e, closest
 
 
 def off_diagonal(x: torch.Tensor) -> torch.Tensor:
@@ -453,12 +471,7 @@ def step(
     kidx = tables.pattern_index(pattern)
     force = action.clamp(-1.0, 1.0) * config.accel_gain  # [B, N, 2], held for the step
     v_max = tables.max_speed[kidx].unsqueeze(-1)  # [B, N, 1], each agent's own pattern
-    p, v, p_e, v_e, closest = state.p, state.v, state.p_e, state.v_e, None
-    for _ in range(config.substeps):  # only positions and velocities move between substeps
-        p, v, p_e, v_e = substep(config, p, v, p_e, force, v_max)
-        if config.substeps > 1:
-            gap = square_distance(p, p_e.unsqueeze(1)).squeeze(-1)
-            closest = gap if closest is None else torch.minimum(closest, gap)
+    p, v, p_e, v_e, closest = integrate(config, state.p, state.v, state.p_e, force, v_max)
     moved = dataclasses.replace(state, p=p, v=v, p_e=p_e, v_e=v_e, pattern=pattern, t=state.t + 1)
     obs = observe(config, tables, moved, kidx)
     rewards, events = rewards_and_events(
