@@ -178,6 +178,26 @@ def test_files_round_trip_and_validate(artifacts: Artifacts, evaluated, tmp_path
     assert not list((tmp_path / "eval").glob(".*tmp*"))
 
 
+def test_sampled_actions_change_the_learned_methods_only_and_are_reproducible(
+    artifacts: Artifacts, tmp_path: Path
+) -> None:
+    names = ["CE", "AT", "Scripted-CE"]
+    mean = evaluate_methods(artifacts, names, episodes=4, seed=3)
+    sampled = evaluate_methods(artifacts, names, episodes=4, seed=3, actions="sampled")
+    again = evaluate_methods(artifacts, names, episodes=4, seed=3, actions="sampled")
+    for name in ("CE", "AT"):  # a Gaussian sample is not the mean
+        assert not torch.equal(mean.methods[name].returns, sampled.methods[name].returns), name
+        assert torch.equal(sampled.methods[name].returns, again.methods[name].returns), name
+    # the scripted controller has no Gaussian: the same episodes either way
+    assert torch.equal(mean.methods["Scripted-CE"].returns, sampled.methods["Scripted-CE"].returns)
+    write(sampled, tmp_path / "sampled")
+    doc = read_metrics(tmp_path / "sampled")
+    assert doc["actions"] == "sampled"
+    assert read_artifact(tmp_path / "sampled").config["actions"] == "sampled"
+    with pytest.raises(ValueError, match="actions='greedy'"):
+        evaluate_methods(artifacts, ["CE"], episodes=2, seed=3, actions="greedy")
+
+
 def test_write_records_the_files_and_what_was_evaluated(
     artifacts: Artifacts, evaluated, tmp_path: Path
 ) -> None:
@@ -187,7 +207,7 @@ def test_write_records_the_files_and_what_was_evaluated(
     got = read_artifact(out, stage="evaluate", kind="metrics")
     assert sorted(p.name for p in out.iterdir()) == sorted([*FILES, RECORD, LOCK])
     assert got.files == {name: sha256_file(out / name) for name in FILES}
-    assert got.config == {"episodes": E, "seed": 7, "methods": list(METHODS)}
+    assert got.config == {"episodes": E, "seed": 7, "methods": list(METHODS), "actions": "mean"}
     assert got.upstream == {
         field: read_artifact(getattr(artifacts, field)).identity()
         for field in ("distill", "imitate", "finetune_ce", "finetune_il")
@@ -197,7 +217,7 @@ def test_write_records_the_files_and_what_was_evaluated(
     other = evaluate_methods(Artifacts(artifacts.distill), ["lf", "CE"], episodes=2, seed=3)
     write(other, tmp_path / "other")
     again = read_artifact(tmp_path / "other", stage="evaluate", kind="metrics")
-    assert again.config == {"episodes": 2, "seed": 3, "methods": ["LF", "CE"]}
+    assert again.config == {"episodes": 2, "seed": 3, "methods": ["LF", "CE"], "actions": "mean"}
     assert again.upstream == {"distill": read_artifact(artifacts.distill).identity()}
 
 
@@ -240,6 +260,7 @@ def _corrupt(doc: dict, path: str, value) -> dict:
         ("seed", KeyError, "seed is missing"),
         ("schema", "other", "schema is 'other'"),
         ("version", 1, "version is 1"),
+        ("actions", "greedy", "actions must be one of"),
         ("methods.CE.R_per_step", KeyError, "methods.CE.R_per_step is missing"),
         ("methods.IA.R_per_episode", math.nan, "methods.IA.R_per_episode is nan"),
         ("methods.LF.comm_down_kB", math.inf, "methods.LF.comm_down_kB is inf"),

@@ -178,7 +178,7 @@ def test_write_report_writes_the_report_its_figures_and_gif_into_its_record(
     root = make_run(tmp_path / "run")
     out = write_report(root, tmp_path / "report", report_config("smoke", 3))
     got = read_artifact(out, stage="report", kind="report")  # every file's sha256 checked
-    figures = ["fig3_returns.png", "fig4a_events.png", "fig4b_r_at.png"]
+    figures = ["fig3_returns.png", "fig4a_events.png", "fig4b_r_at.png", "fig4c_r_at_parts.png"]
     figures += [f"curves_{name}.png" for name in ("teacher8", "teacher4", "distill", "imitate")]
     assert sorted(got.files) == sorted(["report.md", *figures, "episode_IA.gif"])
     assert got.config == {"preset": "smoke", "gif_seed": 3}

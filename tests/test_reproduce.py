@@ -53,6 +53,7 @@ def test_the_report_has_every_table_and_figure(smoke_run: Path) -> None:
         "fig3_returns.png",
         "fig4a_events.png",
         "fig4b_r_at.png",
+        "fig4c_r_at_parts.png",
         "curves_teacher8.png",
         "curves_teacher4.png",
         "curves_distill.png",

@@ -50,6 +50,10 @@ R_NOTE = (
     "R per episode is a sum of penalties, so higher (closer to 0) is better; ± is the 95 % CI "
     "over the episodes. Actions are deterministic (the policy mean)."
 )
+SAMPLED = (
+    "Actions are deterministic (the policy mean).",
+    "Actions are sampled (the policy's Gaussian).",
+)
 SUMMARY_NOTE = (
     "R is a sum of penalties per episode, so higher (closer to 0) is better; R_ci95 is its 95 % "
     "CI half-width. Learned policies act with their mean action."
@@ -364,12 +368,13 @@ def _evaluate(args: argparse.Namespace) -> None:
         seed=args.seed,
         device=args.device,
         skip_missing=True,
+        actions=args.actions,
     )
     paths = write(result, args.out)
     rows = {name: m.metrics() for name, m in result.methods.items()}
     print(f"{args.episodes} episodes (seed {args.seed}), the same for every method:")
     print(methods_table(rows))
-    print(R_NOTE)
+    print(R_NOTE if args.actions == "mean" else R_NOTE.replace(*SAMPLED))
     for name, why in result.skipped.items():
         print(f"skipped {name}: {why}")
     where = Path(paths["json"]).parent
@@ -866,6 +871,12 @@ def _evaluate_args(p: argparse.ArgumentParser) -> None:
         default="runs/evaluate",
         metavar="DIR",
         help="directory for metrics.json/.csv/.md",
+    )
+    p.add_argument(
+        "--actions",
+        choices=("mean", "sampled"),
+        default="mean",
+        help="how each learned pi_s acts: its mean action, or a sample of its Gaussian",
     )
     _device(p)
 

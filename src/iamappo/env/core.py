@@ -279,25 +279,26 @@ def integrate(
     positions and velocities move between substeps; the work is done in place on copies.
     """
     keep, dt = 1.0 - config.damping, config.dt
-    held = force * (dt / config.mass)
+    held = force / config.mass * dt
     reach = config.adversary_speed * dt
     target = ADVERSARY_POLICIES[config.adversary_policy]
     p, v = p.clone(), v.clone()
-    move = torch.zeros_like(p_e)
+    v_e = torch.zeros_like(p_e)
     closest = None
     for _ in range(config.substeps):
         heading = target(p, p_e) - p_e  # from the pre-substep positions
-        v.mul_(keep).add_(held)
         if config.contacts:
-            v.add_(contact_forces(config, p), alpha=dt / config.mass)
-        v.mul_(torch.clamp(v_max / v.square().sum(-1, keepdim=True).sqrt_(), max=1.0))
-        p.add_(v, alpha=dt)
-        gap = heading.square().sum(-1, keepdim=True).sqrt_()
-        move = heading * torch.clamp(reach / gap, max=1.0)  # no overshoot; 0 when on target
-        p_e = p_e + move
-        distance = (p - p_e.unsqueeze(1)).square_().sum(-1)
+            v.mul_(keep).add_((force + contact_forces(config, p)) / config.mass * dt)
+        else:
+            v.mul_(keep).add_(held)
+        speed = norm(v, keepdim=True)
+        v = torch.where(speed > v_max, v / speed.clamp_min(1e-12) * v_max, v)
+        p.add_(v * dt)
+        gap = norm(heading, keepdim=True)
+        v_e = heading / gap.clamp_min(1e-12) * gap.clamp(max=reach) / dt
+        p_e = p_e + v_e * dt
+        distance = square_distance(p, p_e.unsqueeze(1)).squeeze(-1)
         closest = distance if closest is None else torch.minimum(closest, distance, out=closest)
-    v_e = move / dt
     return p, v, p_e, v_e, closest
 
 

@@ -12,8 +12,9 @@ evaluation episodes) is aggregated over seeds with rliable:
   aggregate ordering holds (IQM) and the CI of P(X > Y) lies above 0.5.
 
 Scores are "higher is better" throughout (R is a sum of penalties; for communication X is half
-of CE's or LF's bits and Y the decentralised method's). Evaluation mode: deterministic, each
-policy's mean action. The bootstrap is seeded, so an aggregate is reproducible.
+of CE's or LF's bits and Y the decentralised method's). Evaluation mode: the seeds' own
+(``metrics.json`` ``actions``: the mean action, or sampled), the same for every seed of a cell.
+The bootstrap is seeded, so an aggregate is reproducible.
 
 Writes ``aggregate.json`` (schema ``iamappo-aggregate`` version 1, :func:`validate_aggregate`;
 documented in docs/evaluation.md), ``aggregate.md`` and PNGs (Fig. 3 with CIs over seeds,
@@ -64,7 +65,10 @@ METRICS = (
     "R_at_per_split_step",
 )
 """The per-method metrics aggregated over seeds."""
-EVAL_MODE = "deterministic (each policy's mean action)"
+EVAL_MODES = {
+    "mean": "deterministic (each policy's mean action)",
+    "sampled": "sampled (each policy's Gaussian)",
+}
 CURVES = {
     "teacher8": ("episode/R",),
     "teacher4": ("episode/R",),
@@ -258,6 +262,12 @@ def _aggregate_cell(cell: Cell, boot: _Bootstrap) -> dict[str, Any]:
             "over seeds needs at least 2 (finish the sweep first)"
         )
     seeds = sorted(docs)
+    actions = {d["actions"] for d in docs.values()}
+    if len(actions) > 1:
+        raise ConfigError(
+            f"cell {cell.name!r}: its seeds were evaluated with different actions {sorted(actions)}"
+            "; evaluate every seed the same way"
+        )
     names = [n for n in METHODS if all(n in d["methods"] for d in docs.values())]
 
     def scores(name: str, metric: str) -> np.ndarray:
@@ -334,6 +344,7 @@ def _aggregate_cell(cell: Cell, boot: _Bootstrap) -> dict[str, Any]:
         "seeds": seeds,
         "missing_seeds": missing,
         "episodes": docs[seeds[0]]["episodes"],
+        "actions": actions.pop(),
         "methods": methods,
         "per_seed": per_seed,
         "claims": claims,
@@ -402,13 +413,15 @@ def aggregate(
     root = Path(sweep_dir)
     out = Path(out_dir) if out_dir is not None else root / "aggregate"
     cells = find_cells(root)
+    summaries = {c.name: aggregate_cell(c, reps, seed) for c in cells}
+    modes = sorted({summary["actions"] for summary in summaries.values()})
     doc = {
         "schema": SCHEMA,
         "version": SCHEMA_VERSION,
-        "eval_mode": EVAL_MODE,
+        "eval_mode": "; ".join(EVAL_MODES[m] for m in modes),
         "reps": reps,
         "bootstrap_seed": seed,
-        "cells": {c.name: aggregate_cell(c, reps, seed) for c in cells},
+        "cells": summaries,
     }
     validate_aggregate(doc)
     out.mkdir(parents=True, exist_ok=True)

@@ -36,7 +36,7 @@ from iamappo.env.core import EVENTS, TERMS
 from iamappo.env.fma import FMAEnv
 from iamappo.evaluation.methods import METHODS, Artifacts, Method, build, method
 from iamappo.hierarchy import comm
-from iamappo.hierarchy.rollout import Episode, Policy, rollout
+from iamappo.hierarchy.rollout import ACTIONS, Episode, Policy, rollout
 from iamappo.hierarchy.rules import DivisionRule
 from iamappo.stages import distill
 
@@ -131,6 +131,7 @@ class EvaluationResult:
     artifacts: dict[str, dict[str, Any] | None]  # identity of each given artifact, else None
     methods: dict[str, MethodResult]  # by method name, in evaluation order
     skipped: dict[str, str]  # method name -> why it was not evaluated (missing artifact)
+    actions: str = "mean"  # how learned pi_s act: "mean" or "sampled" (rollout.ACTIONS)
 
     def to_dict(self) -> dict[str, Any]:
         """The ``metrics.json`` document (see ``docs/evaluation.md``)."""
@@ -139,6 +140,7 @@ class EvaluationResult:
             "version": SCHEMA_VERSION,
             "episodes": self.episodes,
             "seed": self.seed,
+            "actions": self.actions,
             "env": self.env.to_dict(),
             "artifacts": self.artifacts,
             "methods": {name: m.metrics() for name, m in self.methods.items()},
@@ -191,6 +193,7 @@ def evaluate_methods(
     seed: int = 12345,
     device: str = "cpu",
     skip_missing: bool = False,
+    actions: str = "mean",
 ) -> EvaluationResult:
     """Each method of ``names`` on the same ``episodes`` seeded episodes (one batch per method).
 
@@ -213,7 +216,7 @@ def evaluate_methods(
     skipped: dict[str, str] = {}
     for name in chosen:
         try:
-            rule, policy = build(name, artifacts, device=device)
+            rule, policy = build(name, artifacts, device=device, actions=actions)
         except ConfigError as err:  # names are valid (checked above): an artifact is not given
             if not skip_missing:
                 raise
@@ -222,7 +225,7 @@ def evaluate_methods(
         results[name] = measure(METHODS[name], env_config, rule, policy, episodes, seed, device)
     if not results:
         raise ConfigError(f"no method could be evaluated: {skipped}")
-    return EvaluationResult(episodes, seed, env_config, identities, results, skipped)
+    return EvaluationResult(episodes, seed, env_config, identities, results, skipped, actions)
 
 
 def artifact_identities(artifacts: Artifacts) -> dict[str, dict[str, Any] | None]:
@@ -249,7 +252,9 @@ def write(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:
         stage=STAGE,
         kind="metrics",
         files={name: text.encode() for name, text in zip(FILES, texts, strict=True)},
-        config=evaluation_config(result.episodes, result.seed, list(result.methods)),
+        config=evaluation_config(
+            result.episodes, result.seed, list(result.methods), result.actions
+        ),
         upstream={k: v for k, v in result.artifacts.items() if v is not None},
         env=result.env.to_dict(),
         info={"skipped": result.skipped},
@@ -258,9 +263,12 @@ def write(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:
     return {name.rsplit(".", 1)[1]: out / name for name in FILES}
 
 
-def evaluation_config(episodes: int, seed: int, methods: Sequence[str]) -> dict[str, Any]:
-    """What an evaluation's record binds to its metrics: episodes, seed and methods."""
-    return {"episodes": episodes, "seed": seed, "methods": list(methods)}
+def evaluation_config(
+    episodes: int, seed: int, methods: Sequence[str], actions: str = "mean"
+) -> dict[str, Any]:
+    """What an evaluation's record binds to its metrics: episodes, seed, methods and how the
+    learned policies acted."""
+    return {"episodes": episodes, "seed": seed, "methods": list(methods), "actions": actions}
 
 
 def read_metrics(evaluate_dir: str | Path) -> dict[str, Any]:
@@ -320,7 +328,17 @@ def validate_metrics(doc: Any) -> None:
     an event count or a communication figure is negative, or ``env`` is not a valid FMAConfig.
     """
     _expect(isinstance(doc, dict), "metrics.json", "must be a JSON object")
-    for key in ("schema", "version", "episodes", "seed", "env", "artifacts", "methods", "skipped"):
+    for key in (
+        "schema",
+        "version",
+        "episodes",
+        "seed",
+        "actions",
+        "env",
+        "artifacts",
+        "methods",
+        "skipped",
+    ):
         _expect(key in doc, key, "is missing")
     _expect(doc["schema"] == SCHEMA, "schema", f"is {doc['schema']!r}, expected {SCHEMA!r}")
     _expect(
@@ -330,6 +348,7 @@ def validate_metrics(doc: Any) -> None:
     )
     _expect(is_int(doc["episodes"]) and doc["episodes"] >= 2, "episodes", "must be an int >= 2")
     _expect(is_int(doc["seed"]), "seed", "must be an int")
+    _expect(doc["actions"] in ACTIONS, "actions", f"must be one of {ACTIONS}")
     _expect(isinstance(doc["env"], dict), "env", "must be an object (FMAConfig.to_dict())")
     try:
         FMAConfig.from_dict(doc["env"])

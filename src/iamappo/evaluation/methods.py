@@ -91,8 +91,11 @@ def method(name: str) -> Method:
     return METHODS[_BY_KEY[key]]
 
 
-def build(name: str, artifacts: Artifacts, device: str = "cpu") -> tuple[DivisionRule, Policy]:
-    """(division rule, low-level policy) of a method, loaded from the stages' artifacts.
+def build(
+    name: str, artifacts: Artifacts, device: str = "cpu", actions: str = "mean"
+) -> tuple[DivisionRule, Policy]:
+    """(division rule, low-level policy) of a method, loaded from the stages' artifacts; a
+    learned pi_s takes its mean action, or samples it (``actions``, see ``rollout.ACTIONS``).
 
     Every call builds a fresh rule (the leader-follower rule keeps per-episode memory).
     Upstream links are checked: pi_f against the student, fine-tuned policies against both.
@@ -122,4 +125,4 @@ def build(name: str, artifacts: Artifacts, device: str = "cpu") -> tuple[Divisio
             rule=under,
             device=device,
         )
-    return rule, actor_policy(actor)
+    return rule, actor_policy(actor, actions)

@@ -27,6 +27,11 @@ from iamappo.evaluation.render import render_method
 from iamappo.hierarchy.comm import BITS_PER_KB, PAPER_TABLE_III, Bits, table_iii
 
 STAGE = "report"
+ACTION_WORDS = {
+    "mean": "deterministic actions (each learned policy's mean)",
+    "sampled": "sampled actions (each learned policy's Gaussian)",
+}
+"""How the report names the evaluation's ``actions``."""
 Summary = Mapping[str, float]
 PAPER_SHARES = {"IL": (0.341, 0.440), "IA": (0.392, 0.506)}
 """The paper's IL/IA communication as fractions of CE's and LF's (its section IV-A). The claim
@@ -205,6 +210,27 @@ def plot_events(methods: Mapping[str, Summary], out: str | Path) -> Path:
     return Path(out)
 
 
+def plot_r_at_parts(methods: Mapping[str, Summary], out: str | Path) -> Path:
+    """R_at's parts per method: the share of steps split and R_at per split step (their
+    product times T is R_at per episode), beside the share of steps well-formed (R_f = 0)."""
+    names = list(methods)
+    fig = _figure(12.0, 3.4)
+    panels = (
+        ("split_share", "share of steps split"),
+        ("R_at_per_split_step", "R_at per split step"),
+        ("formation_ok", "share of steps with R_f = 0"),
+    )
+    for k, (key, title) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1)
+        ax.bar(names, [methods[n][key] for n in names], color=f"C{k + 4}")
+        ax.set_title(title, fontsize=10)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out)
+    return Path(out)
+
+
 def communication_markdown(methods: Mapping[str, Summary]) -> str:
     """Table III: our per-episode communication (kB) of each method beside the paper's."""
     rows = []
@@ -273,6 +299,7 @@ def write_report(
     images = [
         plot_returns(methods, out / "fig3_returns.png"),
         plot_events(methods, out / "fig4a_events.png"),
+        plot_r_at_parts(methods, out / "fig4c_r_at_parts.png"),
         plot_curves(
             {"AT (under CE)": root / "finetune_ce", "IA (under IL)": root / "finetune_il"},
             out / "fig4b_r_at.png",
@@ -291,6 +318,7 @@ def write_report(
         preset=config["preset"],
         episodes=doc["episodes"],
         seed=doc["seed"],
+        actions=ACTION_WORDS[doc["actions"]],
         claims=claims_markdown(check_claims(methods, r_at)),
         table_iii=communication_markdown(methods),
         methods=methods_markdown(methods),
@@ -315,8 +343,7 @@ def write_report(
 REPORT = """# IA-MAPPO reproduction — preset `{preset}`
 
 {episodes} evaluation episodes per method, the same seeded episodes for every method (seed
-{seed}), deterministic actions (each policy's mean). R(t) is a sum of penalties (≤ 0): higher is
-better.
+{seed}), {actions}. R(t) is a sum of penalties (≤ 0): higher is better.
 
 ## The paper's claims
 
@@ -347,6 +374,14 @@ margin over it.
 ![Fig. 4b](fig4b_r_at.png)
 
 Training episodes of the AT (under CE) and IA (under IL) runs, trailing mean over 10 iterations.
+
+![R_at's parts](fig4c_r_at_parts.png)
+
+R_at's parts on the evaluation episodes: R_at per episode = T · (share of steps split) · (R_at
+per split step). Groups are counted as docs/assumptions.md ("Reward") says: every group some
+agent chose, once, and R_at sums the centre distances over ordered pairs of them, so a clean
+split into two F4 d apart gives -2d, and a step on which agents disagree (an F8 chosen by some,
+F4 by others) adds the F8 centre's distance to each F4 centre as well.
 
 ## Learning curves of the other stages
 

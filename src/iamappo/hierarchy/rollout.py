@@ -111,12 +111,21 @@ def rollout(
     )
 
 
-def actor_policy(actor: GaussianActor) -> Policy:
-    """The deterministic (mean) action of ``actor`` on h'_i under the chosen pattern."""
+ACTIONS = ("mean", "sampled")
+"""How a learned pi_s acts in evaluation: its deterministic mean action, or a sample from its
+Gaussian (noise from the env's generator, so episodes stay reproducible)."""
+
+
+def actor_policy(actor: GaussianActor, actions: str = "mean") -> Policy:
+    """``actor`` on h'_i under the chosen pattern: its mean action, or (``actions="sampled"``)
+    a sample of pi(a | h'_i) drawn with the env's generator."""
+    if actions not in ACTIONS:
+        raise ValueError(f"actions={actions!r}: expected one of {ACTIONS}")
 
     def policy(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            return actor(env.observe_team(pattern)[0])
+            h = env.observe_team(pattern)[0]
+            return actor(h) if actions == "mean" else actor.sample(h, env.generator)[0]
 
     return policy
 
