@@ -26,6 +26,7 @@ from iamappo.pipeline.reproduce import reproduce
 from iamappo.pipeline.sweep import grid_cells, parse_seeds, sweep
 
 TRAINED = [s for s in STAGES if s not in ("evaluate", "report")]
+REPS = 300  # bootstrap replications of each sweep's aggregate (5000 by default; its own tests)
 
 
 def weights(run: Path) -> dict[str, str]:
@@ -45,7 +46,7 @@ BEFORE = ray_processes()
 @pytest.fixture(scope="module")
 def smoke_sweep(tmp_path_factory: pytest.TempPathFactory):
     root = tmp_path_factory.mktemp("sweep") / "s"
-    result = sweep(root, "smoke", [0, 1], cpus_per_trial=1, progress=False)
+    result = sweep(root, "smoke", [0, 1], cpus_per_trial=1, progress=False, reps=REPS)
     return root, result
 
 
@@ -92,10 +93,10 @@ def test_a_sweep_stage_is_the_reproduce_stage(smoke_sweep, tmp_path: Path) -> No
 
 def test_a_second_sweep_reruns_nothing(smoke_sweep) -> None:
     root, _ = smoke_sweep
-    again = sweep(root, "smoke", [0, 1], cpus_per_trial=1, progress=False)
+    again = sweep(root, "smoke", [0, 1], cpus_per_trial=1, progress=False, reps=REPS)
     assert again.ran == [] and again.failures == []
     with pytest.raises(ConfigError, match="holds another sweep"):
-        sweep(root, "smoke", [0, 1, 2], progress=False)
+        sweep(root, "smoke", [0, 1, 2], progress=False, reps=REPS)
 
 
 @pytest.mark.slow
@@ -107,7 +108,7 @@ def test_a_failing_stage_is_reported_while_the_other_seeds_finish(
     shutil.copytree(root, broken)
     shutil.rmtree(broken / "seed-1" / "imitate")
     (broken / "seed-1" / "imitate").write_text("not a directory")  # seed 1's imitate fails
-    result = sweep(broken, "smoke", [0, 1], cpus_per_trial=1, progress=False)
+    result = sweep(broken, "smoke", [0, 1], cpus_per_trial=1, progress=False, reps=REPS)
     failed = {f.stage: f.error for f in result.failures}
     assert {f.seed for f in result.failures} == {1}
     assert set(failed) == {"imitate", "finetune_il", "evaluate", "report"}
@@ -138,6 +139,7 @@ def test_the_same_sweep_on_a_started_cluster(tmp_path: Path) -> None:
         address = re.search(r"ray start --address='([^']+)'", log.read_text())[1]
         command = [sys.executable, "-m", "iamappo", "sweep", "--preset", "smoke"]
         command += ["--seeds", "0-1", "--address", address, "--out", str(tmp_path / "c")]
+        command += ["--reps", str(REPS)]
         done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-2000:]
         assert f"{2 * len(STAGES)} stage(s) ran" in done.stdout
@@ -161,7 +163,7 @@ def test_a_killed_sweep_resumes_to_the_same_artifacts(smoke_sweep, tmp_path: Pat
     out = tmp_path / "k"
     code = (
         "from iamappo.pipeline.sweep import sweep; "
-        f"sweep({str(out)!r}, 'smoke', [0, 1], cpus_per_trial=1, progress=False)"
+        f"sweep({str(out)!r}, 'smoke', [0, 1], cpus_per_trial=1, progress=False, reps={REPS})"
     )
     proc = subprocess.Popen([sys.executable, "-c", code])
     deadline = time.time() + 120
@@ -171,7 +173,7 @@ def test_a_killed_sweep_resumes_to_the_same_artifacts(smoke_sweep, tmp_path: Pat
     proc.wait(timeout=60)
     time.sleep(2)
     assert ray_processes() <= BEFORE
-    result = sweep(out, "smoke", [0, 1], cpus_per_trial=1, progress=False)
+    result = sweep(out, "smoke", [0, 1], cpus_per_trial=1, progress=False, reps=REPS)
     assert result.failures == [] and result.ran  # what was cut short ran again
     for seed in (0, 1):
         assert weights(out / f"seed-{seed}") == weights(root / f"seed-{seed}")

@@ -266,6 +266,7 @@ def _sweep(args: argparse.Namespace) -> None:
         address=args.address,
         cpus_per_trial=args.cpus_per_trial,
         device=args.device,
+        reps=args.reps,
     )
     ran = len(result.ran)
     print(f"{ran} stage(s) ran, the others were cached; {result.seconds:.0f} s")
@@ -322,6 +323,9 @@ def _sweep_args(p: argparse.ArgumentParser) -> None:
         type=_at_least(1),
         default=1,
         help="CPUs (and torch threads) each stage task gets",
+    )
+    p.add_argument(
+        "--reps", type=_at_least(100), default=5000, help="bootstrap replications of the aggregate"
     )
     p.add_argument(
         "--grid",

@@ -176,7 +176,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(),
         finetune_mappo={"total_env_steps": 500_000},
         episodes=600,
-        seconds=_seconds(420, 120, 160, 30, 70, 70, 20, 15),
+        seconds=_seconds(1140, 380, 240, 60, 200, 200, 45, 30),
     ),
     "quick": _preset(
         "quick",

@@ -40,7 +40,7 @@ from iamappo.common.config import parse_overrides
 from iamappo.common.errors import ConfigError
 from iamappo.common.files import write_atomic
 from iamappo.common.lock import hold
-from iamappo.evaluation.aggregate import INSTALL, SWEEP_FILE, aggregate
+from iamappo.evaluation.aggregate import INSTALL, REPS, SWEEP_FILE, aggregate
 from iamappo.pipeline.presets import STAGES, UPSTREAM, Preset, preset
 
 log = logging.getLogger(__name__)
@@ -178,8 +178,10 @@ def sweep(
     cpus_per_trial: int = 1,
     progress: bool = True,
     device: str = "cpu",
+    reps: int = REPS,
 ) -> SweepResult:
-    """Run (or resume) one pipeline per cell and seed on Ray, then aggregate over seeds.
+    """Run (or resume) one pipeline per cell and seed on Ray, then aggregate over seeds with
+    ``reps`` bootstrap replications.
 
     ``overrides`` are applied to every cell before its own
     (:meth:`~iamappo.pipeline.presets.Preset.override`).
@@ -231,7 +233,7 @@ def sweep(
     for f in failures:
         log.warning("cell %s seed %d stage %s: %s", f.cell, f.seed, f.stage, f.error)
     try:
-        summary: Path | None = aggregate(root)
+        summary: Path | None = aggregate(root, reps=reps)
     except ConfigError as err:
         if not failures:
             raise
