@@ -187,7 +187,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(episodes=128, epochs=20),
         finetune_mappo={"total_env_steps": 200_000},
         episodes=600,
-        seconds=_seconds(140, 60, 30, 15, 30, 30, 20, 15),
+        seconds=_seconds(379, 194, 45, 18, 70, 78, 50, 32),
     ),
     "smoke": _preset(
         "smoke",
