@@ -470,9 +470,7 @@ def step(
     """
     pattern = pattern.long()
     kidx = tables.pattern_index(pattern)
-    force = action.clamp(-1.0, 1.0) * config.accel_gain  # [B, N, 2], held for the step
-    v_max = tables.max_speed[kidx].unsqueeze(-1)  # [B, N, 1], each agent's own pattern
-    p, v, p_e, v_e, closest = integrate(config, state.p, state.v, state.p_e, force, v_max)
+    p, v, p_e, v_e, closest = physics_step(config, tables, state, action, kidx)
     moved = dataclasses.replace(state, p=p, v=v, p_e=p_e, v_e=v_e, pattern=pattern, t=state.t + 1)
     obs = observe(config, tables, moved, kidx)
     rewards, events = rewards_and_events(

@@ -43,7 +43,7 @@ from iamappo.env.core import EVENTS, TERMS
 from iamappo.evaluation.evaluate import read_metrics
 from iamappo.evaluation.methods import METHODS, PAPER_METHODS
 from iamappo.evaluation.plots import smooth
-from iamappo.evaluation.report import PAIR_CLAIMS, RAN_WORST, r_at_trend
+from iamappo.evaluation.report import ACTION_WORDS, PAIR_CLAIMS, RAN_WORST, r_at_trend
 
 INSTALL = (
     "pip install 'iamappo[sweep]' (in a checkout: pip install -c constraints-cpu.txt -e '.[sweep]')"
@@ -65,10 +65,6 @@ METRICS = (
     "R_at_per_split_step",
 )
 """The per-method metrics aggregated over seeds."""
-EVAL_MODES = {
-    "mean": "deterministic (each policy's mean action)",
-    "sampled": "sampled (each policy's Gaussian)",
-}
 CURVES = {
     "teacher8": ("episode/R",),
     "teacher4": ("episode/R",),
@@ -418,7 +414,7 @@ def aggregate(
     doc = {
         "schema": SCHEMA,
         "version": SCHEMA_VERSION,
-        "eval_mode": "; ".join(EVAL_MODES[m] for m in modes),
+        "eval_mode": "; ".join(ACTION_WORDS[m] for m in modes),
         "reps": reps,
         "bootstrap_seed": seed,
         "cells": summaries,
