@@ -21,9 +21,9 @@ pytest.importorskip("rliable")
 
 from iamappo.common.artifact import WEIGHTS, read_artifact
 from iamappo.common.errors import ConfigError
-from iamappo.pipeline.presets import STAGES
+from iamappo.pipeline.presets import STAGES, preset
 from iamappo.pipeline.reproduce import reproduce
-from iamappo.pipeline.sweep import grid_cells, parse_seeds, sweep
+from iamappo.pipeline.sweep import _schedule, grid_cells, parse_seeds, sweep
 
 TRAINED = [s for s in STAGES if s not in ("evaluate", "report")]
 REPS = 300  # bootstrap replications of each sweep's aggregate (5000 by default; its own tests)
@@ -64,6 +64,59 @@ def test_parse_seeds_and_grids() -> None:
     assert cells[3].name == "mappo.actor_lr=1e-3,distill.epochs=3"
     with pytest.raises(ConfigError, match="--grid"):
         grid_cells(["mappo.actor_lr"])
+
+
+class OrderedRay:
+    """Ray's three calls that the scheduler uses, finishing tasks in the order they were
+    submitted, with a log of ("submit" | "done", seed, stage)."""
+
+    def __init__(self) -> None:
+        self.log: list[tuple[str, int, str]] = []
+        self.tasks: dict[int, tuple[int, str]] = {}
+
+    def remote(self, **_: object):
+        def wrap(_fn):
+            fake = self
+
+            class Task:
+                @staticmethod
+                def remote(run: str, _preset, stage: str, _device, *_deps) -> int:
+                    seed = int(Path(run).name.removeprefix("seed-"))
+                    ref = len(fake.tasks)
+                    fake.tasks[ref] = (seed, stage)
+                    fake.log.append(("submit", seed, stage))
+                    return ref
+
+            return Task
+
+        return wrap
+
+    def wait(self, refs: list[int], num_returns: int) -> tuple[list[int], list[int]]:
+        first = min(refs)
+        return [first], [r for r in refs if r != first]
+
+    def get(self, ref: int) -> bool:
+        self.log.append(("done", *self.tasks[ref]))
+        return True
+
+
+@pytest.mark.parametrize("window", [1, 2])
+def test_the_sweep_keeps_at_most_window_pipelines_in_flight_in_seed_order(
+    window: int, tmp_path: Path
+) -> None:
+    fake = OrderedRay()
+    cells = grid_cells(())
+    plans = {cells[0].name: preset("smoke")}
+    ran, failures = _schedule(fake, tmp_path, plans, cells, [0, 1, 2], 1, False, "cpu", window)
+    assert failures == [] and len(ran) == 3 * len(STAGES)
+    started = [seed for kind, seed, stage in fake.log if kind == "submit" and stage == STAGES[0]]
+    assert started == [0, 1, 2]
+    for seed in range(window, 3):  # a seed starts only once an earlier one has finished
+        start = fake.log.index(("submit", seed, STAGES[0]))
+        finished = {
+            s for kind, s, stage in fake.log[:start] if kind == "done" and stage == "report"
+        }
+        assert len(finished) == seed - window + 1
 
 
 def test_a_sweep_runs_every_stage_of_every_seed_and_aggregates(smoke_sweep) -> None:

@@ -6,9 +6,11 @@ is interrupted (SIGTERM, Ctrl-C); with an address
 (``auto``, ``ray://...`` or ``HOST:PORT``) the same command runs on an existing cluster, whose
 nodes must see the output directory (a shared filesystem). Stages that do not depend on each
 other run side by side (teacher8 with teacher4, finetune_ce with imitate and finetune_il, seeds
-with seeds); each task asks Ray for ``cpus_per_trial`` CPUs and sets its torch threads to what
-Ray gave it, so the CPUs are never oversubscribed. Every stage is the reproduce pipeline's cached
-stage, so a sweep run again re-runs nothing that finished; a failed task is retried once and
+with seeds); at most CPUs / ``cpus_per_trial`` pipelines are in flight, taken in order, so an
+interrupted sweep has finished its first seeds instead of every seed's teachers. Each task asks
+Ray for ``cpus_per_trial`` CPUs and sets its torch threads to what Ray gave it, so the CPUs are
+never oversubscribed. Every stage is the reproduce pipeline's cached stage, so a sweep run again
+re-runs nothing that finished; a failed task is retried once and
 then reported with its cell, seed and error while the other seeds finish.
 
 Layout::
@@ -226,7 +228,11 @@ def sweep(
                 f"--cpus-per-trial {cpus_per_trial}: no node of the Ray cluster has that many "
                 f"CPUs (the largest has {largest:g}); every task would wait forever"
             )
-        ran, failures = _schedule(ray, root, plans, cells, seeds, cpus_per_trial, progress, device)
+        cpus = sum(n["Resources"].get("CPU", 0) for n in ray.nodes() if n["Alive"])
+        window = max(1, int(cpus // cpus_per_trial))
+        ran, failures = _schedule(
+            ray, root, plans, cells, seeds, cpus_per_trial, progress, device, window
+        )
     finally:
         signal.signal(signal.SIGTERM, previous)
         ray.shutdown()
@@ -255,32 +261,42 @@ def _schedule(
     cpus: int,
     progress: bool,
     device: str,
+    window: int,
 ) -> tuple[list[tuple[str, int, str]], list[Failure]]:
-    """Submit every stage of every (cell, seed) with its upstream stages as dependencies; wait
-    for all, with one progress bar; return the stages that ran and the failures."""
+    """Submit every stage of a (cell, seed) pipeline with its upstream stages as dependencies,
+    at most ``window`` pipelines at a time, in order (the next starts when one finishes, so an
+    interrupted sweep keeps the seeds it finished); wait for all, with one progress bar; return
+    the stages that ran and the failures."""
     task = ray.remote(num_cpus=cpus, max_retries=1, retry_exceptions=True)(_run_stage)
+    queue = [(cell, seed) for cell in cells for seed in seeds]
     refs: dict[Any, tuple[str, int, str]] = {}
-    by_key: dict[tuple[str, int, str], Any] = {}
-    for cell in cells:
-        chosen = plans[cell.name]
-        for seed in seeds:
-            run = root / cell.dir / f"seed-{seed}"
-            seeded = chosen.with_seed(seed)
-            for stage in STAGES:
-                deps = [by_key[(cell.name, seed, u)] for u in UPSTREAM[stage]]
-                ref = task.remote(str(run), seeded, stage, device, *deps)
-                refs[ref] = (cell.name, seed, stage)
-                by_key[(cell.name, seed, stage)] = ref
+    left: dict[tuple[str, int], int] = {}  # stages of each submitted pipeline not yet done
+
+    def submit(cell: SweepCell, seed: int) -> None:
+        run = root / cell.dir / f"seed-{seed}"
+        seeded = plans[cell.name].with_seed(seed)
+        by_stage: dict[str, Any] = {}
+        for stage in STAGES:
+            deps = [by_stage[u] for u in UPSTREAM[stage]]
+            by_stage[stage] = task.remote(str(run), seeded, stage, device, *deps)
+            refs[by_stage[stage]] = (cell.name, seed, stage)
+        left[(cell.name, seed)] = len(STAGES)
+
     failed: set[tuple[str, int, str]] = set()
     failures: list[Failure] = []
     ran: list[tuple[str, int, str]] = []
-    pending = list(refs)
     with tqdm(
-        total=len(pending), disable=not progress, desc="sweep", unit="stage", smoothing=0.1
+        total=len(queue) * len(STAGES),
+        disable=not progress,
+        desc="sweep",
+        unit="stage",
+        smoothing=0.1,
     ) as bar:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            cell, seed, stage = refs[done[0]]
+        while queue or refs:
+            while queue and len(left) < window:
+                submit(*queue.pop(0))
+            done, _ = ray.wait(list(refs), num_returns=1)
+            cell, seed, stage = refs.pop(done[0])
             try:
                 if ray.get(done[0]):
                     ran.append((cell, seed, stage))
@@ -289,6 +305,9 @@ def _schedule(
                 cause = f"skipped: upstream {broken[0]} failed" if broken else _first_line(err)
                 failed.add((cell, seed, stage))
                 failures.append(Failure(cell, seed, stage, cause))
+            left[(cell, seed)] -= 1
+            if left[(cell, seed)] == 0:
+                del left[(cell, seed)]
             bar.update(1)
             bar.set_postfix_str(f"{cell} seed {seed} {stage}")
     return ran, failures
