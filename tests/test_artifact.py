@@ -77,7 +77,12 @@ def test_round_trip_is_exact(saved: Path) -> None:
         assert torch.equal(original(obs), actor(obs))
     assert record.config == json.loads(json.dumps(CONFIG))  # tuples come back as lists
     assert record.env == ENV.to_dict() and record.info == {"note": "made by a test"}
-    assert actor.spec() == {"obs_dim": ENV.team_obs_dim, "act_dim": 2, "hidden_sizes": [8, 4]}
+    assert actor.spec() == {
+        "obs_dim": ENV.team_obs_dim,
+        "act_dim": 2,
+        "hidden_sizes": [8, 4],
+        "inputs": "raw",
+    }
     assert record.network == actor.spec()
 
 
@@ -86,7 +91,13 @@ def test_a_division_policy_round_trips_through_its_spec() -> None:
     pi_f = DivisionPolicy(division_feature_dim(8, 2, "o"), 2, (6, 5), features="o")
     pi_f.obs_norm.update(torch.randn(20, pi_f.in_dim))
     spec = pi_f.spec()
-    assert spec == {"in_dim": 43, "num_formations": 2, "hidden_sizes": [6, 5], "features": "o"}
+    assert spec == {
+        "in_dim": 43,
+        "num_formations": 2,
+        "hidden_sizes": [6, 5],
+        "features": "o",
+        "inputs": "raw",
+    }
     copy = DivisionPolicy.from_spec(json.loads(json.dumps(spec)), pi_f.state_dict())
     assert all(torch.equal(v, copy.state_dict()[k]) for k, v in pi_f.state_dict().items())
     with pytest.raises(ValueError, match="feature set"):

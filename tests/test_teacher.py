@@ -30,13 +30,16 @@ TINY = TeacherConfig(
 )
 
 
-def test_teacher_artifact_round_trips_and_evaluates(tmp_path: Path) -> None:
-    out = teacher.train(TINY, tmp_path / "f4", progress=False)
+@pytest.mark.parametrize("inputs", ["raw", "relative"])
+def test_teacher_artifact_round_trips_and_evaluates(inputs: str, tmp_path: Path) -> None:
+    config = TINY.replace(mappo={"inputs": inputs})
+    out = teacher.train(config, tmp_path / "f4", progress=False)
     actor, record = teacher.load(out)
     assert record.stage == "teacher" and record.kind == "actor" and record.upstream == {}
     assert record.config["formation"] == 4 and record.env == TINY.env.to_dict()
-    assert TeacherConfig.from_dict(record.config) == TINY
-    assert record.network == actor.spec() == {"obs_dim": 34, "act_dim": 2, "hidden_sizes": [8]}
+    assert TeacherConfig.from_dict(record.config) == config
+    want = {"obs_dim": 34, "act_dim": 2, "hidden_sizes": [8], "inputs": inputs}
+    assert record.network == actor.spec() == want
     results = teacher.evaluate(out, episodes=5, seed=0)
     assert set(results) == {"teacher", "scripted", "random"}
     for summary in results.values():

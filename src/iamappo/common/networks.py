@@ -42,6 +42,37 @@ class RunningMeanStd(nn.Module):
         return (x * self.var.sqrt().clamp_min(1e-6) + self.mean).to(x.dtype)
 
 
+INPUTS = ("raw", "relative")
+"""What a network computes on before its running normalisation: ``raw``, the observation as the
+environment gives it (the paper's); ``relative``, every position in it made relative (see
+:func:`relative_obs` and :func:`centred_state`). Both are functions of the same input."""
+
+OWN_DIM, SLOT_DIM = 6, 4
+"""The observation layout these networks read (``iamappo.env.core``'s, checked by the tests):
+``[p_i, v_i, p_e]`` then slots ``(p_j, v_j)``, an empty slot all zeros."""
+
+
+def relative_obs(obs: torch.Tensor) -> torch.Tensor:
+    """``obs [..., 6 + 4 S]`` with ``p_e`` and every filled slot's ``p_j`` replaced by their offset
+    from ``p_i``: ``[p_i, v_i, p_e - p_i, (p_j - p_i, v_j), ...]``. Empty slots stay zero."""
+    own, slots = obs[..., :OWN_DIM], obs[..., OWN_DIM:].unflatten(-1, (-1, SLOT_DIM))
+    p_i = own[..., None, 0:2]  # [..., 1, 2]
+    filled = slots.ne(0).any(-1, keepdim=True)
+    offsets = torch.where(filled, slots[..., 0:2] - p_i, 0.0)
+    slots = torch.cat([offsets, slots[..., 2:]], -1).flatten(-2)
+    return torch.cat([own[..., 0:4], own[..., 4:6] - own[..., 0:2], slots], -1)
+
+
+def centred_state(state: torch.Tensor) -> torch.Tensor:
+    """``s [..., 4 N + 4] = [(p_i, v_i) ..., p_e, v_e]`` as ``[c, (p_i - c, v_i) ..., p_e - c,
+    v_e]`` ``[..., 4 N + 6]``, with ``c`` the agents' mean position (the area's edge and the
+    pursuer are seen from the swarm, the formation from its centre)."""
+    agents = state[..., :-4].unflatten(-1, (-1, 4))  # [..., N, 4]
+    centre = agents[..., 0:2].mean(-2)  # [..., 2]
+    moved = torch.cat([agents[..., 0:2] - centre.unsqueeze(-2), agents[..., 2:]], -1)
+    return torch.cat([centre, moved.flatten(-2), state[..., -4:-2] - centre, state[..., -2:]], -1)
+
+
 class MLP(nn.Module):
     """``Linear -> Tanh`` per hidden layer, then a linear head (orthogonal init)."""
 
@@ -67,22 +98,33 @@ class MLP(nn.Module):
 class GaussianActor(nn.Module):
     """pi(a | o): a diagonal Gaussian over the 2-D acceleration with a learned, state-free std.
 
-    ``forward(obs [..., obs_dim]) -> mean [..., act_dim]`` on raw observations, normalised by the
-    running statistics ``obs_norm`` (updated by the trainer between iterations, frozen within
-    one). Actions are sampled unclipped (the env clips them); log-probabilities are of the
-    unclipped sample.
+    ``forward(obs [..., obs_dim]) -> mean [..., act_dim]`` on raw observations, made relative
+    first if ``inputs="relative"`` (:data:`INPUTS`), normalised by the running statistics
+    ``obs_norm`` (updated by the trainer between iterations, frozen within one). Actions are
+    sampled unclipped (the env clips them); log-probabilities are of the unclipped sample.
     """
 
     def __init__(
-        self, obs_dim: int, act_dim: int, hidden: Sequence[int], init_log_std: float
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int],
+        init_log_std: float,
+        inputs: str = "raw",
     ) -> None:
         super().__init__()
+        check_inputs(inputs)
+        self.inputs = inputs
         self.obs_norm = RunningMeanStd((obs_dim,))
         self.mean = MLP(obs_dim, hidden, act_dim, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
 
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """What ``obs_norm`` sees: ``obs`` itself, or :func:`relative_obs` of it."""
+        return relative_obs(obs) if self.inputs == "relative" else obs
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.mean(self.obs_norm.normalize(obs))
+        return self.mean(self.obs_norm.normalize(self.features(obs)))
 
     def sample(
         self, obs: torch.Tensor, generator: torch.Generator
@@ -102,7 +144,8 @@ class GaussianActor(nn.Module):
         return torch.distributions.Normal(0.0, self.log_std.exp()).entropy().sum()
 
     def spec(self) -> dict[str, Any]:
-        """What rebuilds the network (JSON-able): ``{"obs_dim", "act_dim", "hidden_sizes"}``.
+        """What rebuilds the network (JSON-able): ``{"obs_dim", "act_dim", "hidden_sizes",
+        "inputs"}``.
 
         The std's initial value is not part of it: the learned ``log_std`` is in the state.
         """
@@ -111,6 +154,7 @@ class GaussianActor(nn.Module):
             "obs_dim": linears[0].in_features,
             "act_dim": linears[-1].out_features,
             "hidden_sizes": [m.out_features for m in linears[:-1]],
+            "inputs": self.inputs,
         }
 
     @classmethod
@@ -119,10 +163,16 @@ class GaussianActor(nn.Module):
     ) -> GaussianActor:
         """The actor :meth:`spec` describes, with ``state`` (a state dict) loaded if given.
 
-        Raises ValueError if ``spec`` is malformed or ``state`` does not fit the network.
+        A spec without ``inputs`` (written before it existed) is ``raw``. Raises ValueError if
+        ``spec`` is malformed or ``state`` does not fit the network.
         """
         check_spec(spec, ints=("obs_dim", "act_dim"), lists=("hidden_sizes",))
-        actor = cls(spec["obs_dim"], spec["act_dim"], spec["hidden_sizes"], init_log_std=0.0)
+        inputs = spec.get("inputs", "raw")
+        if inputs not in INPUTS:
+            raise ValueError(f"network {dict(spec)}: inputs={inputs!r} is not one of {INPUTS}")
+        actor = cls(
+            spec["obs_dim"], spec["act_dim"], spec["hidden_sizes"], init_log_std=0.0, inputs=inputs
+        )
         if state is not None:
             load_state(actor, state, spec)
         return actor
@@ -130,18 +180,33 @@ class GaussianActor(nn.Module):
 
 class Critic(nn.Module):
     """V(s): ``forward(state [..., state_dim]) -> value [...]`` (or ``[..., heads]`` with
-    ``heads > 1``: one value per agent) in normalised value units, on raw states normalised by
-    the running statistics ``state_norm``."""
+    ``heads > 1``: one value per agent) in normalised value units, on raw states (or, with
+    ``inputs="relative"``, :func:`centred_state` of them) normalised by the running statistics
+    ``state_norm``."""
 
-    def __init__(self, state_dim: int, hidden: Sequence[int], heads: int = 1) -> None:
+    def __init__(
+        self, state_dim: int, hidden: Sequence[int], heads: int = 1, inputs: str = "raw"
+    ) -> None:
         super().__init__()
-        self.heads = heads
-        self.state_norm = RunningMeanStd((state_dim,))
-        self.value = MLP(state_dim, hidden, heads, out_gain=1.0)
+        check_inputs(inputs)
+        self.heads, self.inputs = heads, inputs
+        width = state_dim + 2 if inputs == "relative" else state_dim
+        self.state_norm = RunningMeanStd((width,))
+        self.value = MLP(width, hidden, heads, out_gain=1.0)
+
+    def features(self, state: torch.Tensor) -> torch.Tensor:
+        """What ``state_norm`` sees: ``state`` itself, or :func:`centred_state` of it."""
+        return centred_state(state) if self.inputs == "relative" else state
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        value = self.value(self.state_norm.normalize(state))
+        value = self.value(self.state_norm.normalize(self.features(state)))
         return value.squeeze(-1) if self.heads == 1 else value
+
+
+def check_inputs(inputs: str) -> None:
+    """ValueError unless ``inputs`` is one of :data:`INPUTS`."""
+    if inputs not in INPUTS:
+        raise ValueError(f"inputs={inputs!r}: expected one of {INPUTS}")
 
 
 def check_spec(spec: Mapping[str, Any], ints: Sequence[str], lists: Sequence[str] = ()) -> None:

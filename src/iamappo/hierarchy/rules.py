@@ -24,7 +24,15 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from iamappo.common.networks import MLP, RunningMeanStd, check_spec, load_state
+from iamappo.common.networks import (
+    INPUTS,
+    MLP,
+    RunningMeanStd,
+    check_inputs,
+    check_spec,
+    load_state,
+    relative_obs,
+)
 from iamappo.env.core import OWN_DIM, OWN_P, OWN_PE, SLOT_DIM, FMAState, Tables, off_diagonal
 from iamappo.hierarchy import comm
 
@@ -292,6 +300,8 @@ class DivisionPolicy(nn.Module):
 
     An MLP on h_i (:func:`division_features` of the set ``features``), shared by all agents, with
     the inputs normalised by running statistics ``obs_norm`` (fitted by the imitation stage).
+    With ``inputs="relative"`` the o_i part of h_i is first made relative to p_i
+    (:func:`~iamappo.common.networks.relative_obs`), a fixed function of o_i.
     Trained by imitation to regress the central rule's one-hot instruction, so outputs are
     unbounded reals near {0, 1}.
     """
@@ -302,25 +312,37 @@ class DivisionPolicy(nn.Module):
         num_formations: int,
         hidden: Sequence[int],
         features: str = "o",
+        inputs: str = "raw",
     ) -> None:
         super().__init__()
         _check_features(features)
+        check_inputs(inputs)
         self.in_dim, self.num_formations, self.hidden = in_dim, num_formations, tuple(hidden)
-        self.features = features
+        self.features, self.inputs = features, inputs
+        extra = num_formations + 2 if features == "o+rule" else 0
+        others = (in_dim - OWN_DIM - num_formations - extra) // (SLOT_DIM + 1)  # N - 1
+        self.o_dim = OWN_DIM + SLOT_DIM * others
         self.obs_norm = RunningMeanStd((in_dim,))
         self.net = MLP(in_dim, hidden, num_formations, out_gain=0.01)
 
+    def features_of(self, h: torch.Tensor) -> torch.Tensor:
+        """What ``obs_norm`` sees: ``h``, or ``h`` with its o_i part made relative."""
+        if self.inputs == "raw":
+            return h
+        return torch.cat([relative_obs(h[..., : self.o_dim]), h[..., self.o_dim :]], -1)
+
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.net(self.obs_norm.normalize(h))
+        return self.net(self.obs_norm.normalize(self.features_of(h)))
 
     def spec(self) -> dict[str, Any]:
         """What rebuilds the network (JSON-able): ``{"in_dim", "num_formations",
-        "hidden_sizes", "features"}``."""
+        "hidden_sizes", "features", "inputs"}``."""
         return {
             "in_dim": self.in_dim,
             "num_formations": self.num_formations,
             "hidden_sizes": list(self.hidden),
             "features": self.features,
+            "inputs": self.inputs,
         }
 
     @classmethod
@@ -338,7 +360,12 @@ class DivisionPolicy(nn.Module):
                 f"(features={spec.get('features')!r})"
             )
         check_spec(spec, ints=("in_dim", "num_formations"), lists=("hidden_sizes",))
-        pi_f = cls(spec["in_dim"], spec["num_formations"], spec["hidden_sizes"], spec["features"])
+        inputs = spec.get("inputs", "raw")  # records written before it existed are raw
+        if inputs not in INPUTS:
+            raise ValueError(f"network {dict(spec)}: inputs={inputs!r} is not one of {INPUTS}")
+        pi_f = cls(
+            spec["in_dim"], spec["num_formations"], spec["hidden_sizes"], spec["features"], inputs
+        )
         if state is not None:
             load_state(pi_f, state, spec)
         return pi_f

@@ -7,6 +7,7 @@ import functools
 import typing
 
 from iamappo.common.config import ConfigBase
+from iamappo.common.networks import INPUTS
 
 MAX_LOG_STD = 20.0
 """Largest ``|init_log_std|``. The policy's log-density divides by std^2 = exp(2 log std),
@@ -48,6 +49,10 @@ class MAPPOConfig(ConfigBase):
     """Gradient-norm clip, actor and critic separately."""
     hidden_sizes: tuple[int, ...] = (64, 64)
     """Hidden widths of actor and critic."""
+    inputs: str = "raw"
+    """What actor and critic compute on (``common.networks.INPUTS``): ``raw`` observations and
+    states, or ``relative``: positions relative to the agent (actor) and to the swarm's centre
+    (critic), a fixed function inside the networks; see docs/assumptions.md."""
     init_log_std: float = -0.5
     """Initial log std of the Gaussian policy."""
     update_obs_norm: bool = True
@@ -92,6 +97,7 @@ class MAPPOConfig(ConfigBase):
             f"must be in [-{MAX_LOG_STD:g}, {MAX_LOG_STD:g}] (see mappo.config.MAX_LOG_STD)",
         )
         need(self.credit in ("agent", "team"), "credit", "'agent' or 'team'")
+        need(self.inputs in INPUTS, "inputs", f"one of {list(INPUTS)}")
         need(self.lr_schedule in ("linear", "constant"), "lr_schedule", "'linear' or 'constant'")
         need(
             len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),

@@ -134,10 +134,12 @@ class MAPPO:
         self.config = config
         dev = torch.device(config.device)
         torch.manual_seed(config.seed)
-        self.actor = GaussianActor(obs_dim, 2, config.hidden_sizes, config.init_log_std).to(dev)
+        self.actor = GaussianActor(
+            obs_dim, 2, config.hidden_sizes, config.init_log_std, config.inputs
+        ).to(dev)
         self.actor.log_std.requires_grad_(config.learn_std)
         heads = num_agents if config.credit == "agent" else 1
-        self.critic = Critic(state_dim, config.hidden_sizes, heads).to(dev)
+        self.critic = Critic(state_dim, config.hidden_sizes, heads, config.inputs).to(dev)
         self.value_norm = RunningMeanStd().to(dev)
         self.actor_opt = torch.optim.Adam(
             self.actor.parameters(), lr=config.actor_lr, eps=1e-5, fused=True
@@ -211,8 +213,8 @@ class MAPPO:
                 )
         # input statistics move between iterations only, so the ratio of the first minibatch is 1
         if c.update_obs_norm:
-            self.actor.obs_norm.update(rollout.obs)
-        self.critic.state_norm.update(rollout.state)
+            self.actor.obs_norm.update(self.actor.features(rollout.obs))
+        self.critic.state_norm.update(self.critic.features(rollout.state))
         var = returns.var()
         explained = 1.0 - (returns - old_values).var() / var if var > 0 else torch.tensor(0.0)
         mean = {k: sum(v) / len(v) for k, v in stats.items()}

@@ -38,7 +38,7 @@ from iamappo.common.artifact import (
 from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError, TrainingError
 from iamappo.common.files import tensor_digest
-from iamappo.common.networks import GaussianActor
+from iamappo.common.networks import INPUTS, GaussianActor
 from iamappo.common.run import Run, restore, snapshot
 from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
@@ -80,6 +80,9 @@ class DistillConfig(ConfigBase):
     """Adam learning rate (constant)."""
     hidden_sizes: tuple[int, ...] | None = None
     """Hidden widths of pi_s; None: the teachers' (which must then agree)."""
+    inputs: str | None = None
+    """What pi_s computes on (``common.networks.INPUTS``); None: the teachers' (which must
+    then agree)."""
     seed: int = 0
     """Seed of the collection envs (the held-out ones use seed + 1), the student's
     initialisation and the minibatch order."""
@@ -104,6 +107,11 @@ class DistillConfig(ConfigBase):
             or (len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes)),
             "hidden_sizes",
             "None (the teachers') or at least one layer, widths >= 1",
+        )
+        need(
+            self.inputs is None or self.inputs in INPUTS,
+            "inputs",
+            f"None (the teachers') or one of {list(INPUTS)}",
         )
 
 
@@ -312,7 +320,8 @@ def train(
     out = Path(out_dir)
     Run.check_start(out, resume)  # before collecting: a refusal costs nothing
     teachers = load_teachers(teacher_dirs, config.device)
-    hidden = _student_hidden(config, teachers)
+    hidden = tuple(_teachers_choice(config, teachers, "hidden_sizes"))
+    inputs = _teachers_choice(config, teachers, "inputs")
 
     # collect: the replay memory B, and held-out pairs from other episodes
     replay = fill_replay(
@@ -336,7 +345,7 @@ def train(
         "replay_sha256": tensor_digest(obs, target),
     }
 
-    student = _new_student(teachers, hidden, obs, config.seed)
+    student = _new_student(teachers, hidden, inputs, obs, config.seed)
     optimizer = torch.optim.Adam(student.mean.parameters(), lr=config.lr)
     order_rng = torch.Generator("cpu").manual_seed(config.seed + 1)
     columns = ["loss/distill", "holdout/mse", *(f"holdout/mse_F{c}" for c in replay)]
@@ -376,20 +385,20 @@ def train(
     return out
 
 
-def _student_hidden(config: DistillConfig, teachers: Teachers) -> tuple[int, ...]:
-    if config.hidden_sizes is not None:
-        return config.hidden_sizes
-    sizes = {c: tuple(a.spec()["hidden_sizes"]) for c, a in teachers.actors.items()}
-    if len(set(sizes.values())) > 1:
+def _teachers_choice(config: DistillConfig, teachers: Teachers, field: str) -> Any:
+    """``config.<field>``, or where it is None the teachers' common network ``spec()[field]``."""
+    if getattr(config, field) is not None:
+        return getattr(config, field)
+    values = {c: a.spec()[field] for c, a in teachers.actors.items()}
+    if len({str(v) for v in values.values()}) > 1:
         raise ConfigError(
-            f"DistillConfig.hidden_sizes=None: the teachers' hidden sizes differ ({sizes}); "
-            "set hidden_sizes"
+            f"DistillConfig.{field}=None: the teachers' {field} differ ({values}); set {field}"
         )
-    return next(iter(sizes.values()))
+    return next(iter(values.values()))
 
 
 def _new_student(
-    teachers: Teachers, hidden: tuple[int, ...], obs: torch.Tensor, seed: int
+    teachers: Teachers, hidden: tuple[int, ...], inputs: str, obs: torch.Tensor, seed: int
 ) -> GaussianActor:
     """pi_s, seeded; input statistics of the replay memory; log std the teachers' mean.
 
@@ -397,11 +406,13 @@ def _new_student(
     """
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        student = GaussianActor(teachers.env.team_obs_dim, 2, hidden, init_log_std=0.0)
+        student = GaussianActor(
+            teachers.env.team_obs_dim, 2, hidden, init_log_std=0.0, inputs=inputs
+        )
     student = student.to(teachers.device)
     with torch.no_grad():
         student.log_std.copy_(torch.stack([a.log_std for a in teachers.actors.values()]).mean(0))
-    student.obs_norm.update(obs)
+    student.obs_norm.update(student.features(obs))
     return student
 
 

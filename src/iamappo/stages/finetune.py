@@ -64,9 +64,10 @@ def _default_mappo() -> MAPPOConfig:
 class FinetuneConfig(ConfigBase):
     """An AT run: which frozen division rule, which reward, and the trainer's hyperparameters.
 
-    ``mappo.hidden_sizes`` is not used: actor and critic take the student's hidden sizes (the
-    actor is the student's network); the record keeps the config as given. A partial ``mappo``
-    mapping in :meth:`from_dict` overrides these fine-tuning defaults, not MAPPOConfig's.
+    ``mappo.hidden_sizes`` and ``mappo.inputs`` are not used: actor and critic take the
+    student's (the actor is the student's network); the record keeps the config as given. A
+    partial ``mappo`` mapping in :meth:`from_dict` overrides these fine-tuning defaults, not
+    MAPPOConfig's.
     """
 
     rule: str = "ce"
@@ -134,7 +135,8 @@ def train(
     env_config = FMAConfig.from_dict(student_artifact.env or {})
     rule, extra = frozen_rule(config.rule, distill_dir, imitate_dir, config.mappo.device)
     # the actor is pi_s's network; the record keeps the config as given (what a cache compares)
-    mappo = config.mappo.replace(hidden_sizes=tuple(student.spec()["hidden_sizes"]))
+    spec = student.spec()
+    mappo = config.mappo.replace(hidden_sizes=tuple(spec["hidden_sizes"]), inputs=spec["inputs"])
     upstream = {"distill": student_artifact.identity(), **extra}
     meta = {
         "stage": STAGE,

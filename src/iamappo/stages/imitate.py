@@ -37,6 +37,7 @@ from iamappo.common.artifact import (
 from iamappo.common.config import ConfigBase
 from iamappo.common.errors import TrainingError
 from iamappo.common.files import tensor_digest
+from iamappo.common.networks import INPUTS
 from iamappo.common.run import Run, restore, snapshot
 from iamappo.env.config import FMAConfig
 from iamappo.env.core import OWN_PV, SLOT_DIM, Tables, team_slots
@@ -77,6 +78,9 @@ class ImitateConfig(ConfigBase):
     """pi_f's input set (:data:`~iamappo.hierarchy.rules.FEATURE_SETS`): ``"o"`` is o_i with its
     slot mask and current pattern (the paper's h_i = o_i); ``"o+rule"``, a labelled variant,
     adds the central rule applied to what agent i hears."""
+    inputs: str = "raw"
+    """What pi_f computes on (``common.networks.INPUTS``): h_i as it is, or with its o_i part
+    relative to p_i (see docs/assumptions.md)."""
     seed: int = 0
     """Seed of the training episodes (held-out: seed + 1), pi_f's init and the minibatch order."""
     device: str = "cpu"
@@ -94,6 +98,7 @@ class ImitateConfig(ConfigBase):
             need(getattr(self, name) >= 1, name, "an int >= 1")
         self.need_seed()
         need(self.features in FEATURE_SETS, "features", f"one of {FEATURE_SETS}")
+        need(self.inputs in INPUTS, "inputs", f"one of {list(INPUTS)}")
         need(math.isfinite(self.lr) and self.lr > 0, "lr", "a finite number > 0")
         need(
             len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),
@@ -246,8 +251,9 @@ def train(
         env_config.num_formations,
         config.hidden_sizes,
         config.features,
+        config.inputs,
     ).to(dev)
-    pi_f.obs_norm.update(h)
+    pi_f.obs_norm.update(pi_f.features_of(h))
     optim = torch.optim.Adam(pi_f.parameters(), lr=config.lr)
     order = torch.Generator("cpu").manual_seed(config.seed + 2)
     run = Run(

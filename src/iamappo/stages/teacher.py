@@ -104,6 +104,7 @@ def load(run_dir: str | Path, device: str = "cpu") -> tuple[GaussianActor, Artif
     expected: dict[str, Any] = {
         "obs_dim": config.env.team_obs_dim,
         "hidden_sizes": list(config.mappo.hidden_sizes),
+        "inputs": config.mappo.inputs,
     }
     spec = actor.spec()
     if {k: spec[k] for k in expected} != expected or artifact.env != config.env.to_dict():

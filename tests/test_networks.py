@@ -1,0 +1,81 @@
+"""The networks' fixed input transforms: relative observations and the centred state, checked
+against hand-computed values and the environment's own layout."""
+
+import pytest
+import torch
+
+from iamappo.common import networks
+from iamappo.common.networks import Critic, GaussianActor, centred_state, relative_obs
+from iamappo.env import FMAConfig, FMAEnv, core
+from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim, division_features
+
+
+def test_the_layout_is_the_environments() -> None:
+    assert (networks.OWN_DIM, networks.SLOT_DIM) == (core.OWN_DIM, core.SLOT_DIM)
+    assert (slice(0, 2), slice(2, 4), slice(4, 6)) == (core.OWN_P, core.OWN_V, core.OWN_PE)
+
+
+def test_relative_obs_by_hand() -> None:
+    own = [1.0, 2.0, 0.1, 0.2, 4.0, -1.0]  # p_i, v_i, p_e
+    filled = [1.5, 2.5, -0.3, 0.4]  # p_j, v_j
+    empty = [0.0, 0.0, 0.0, 0.0]
+    obs = torch.tensor([own + filled + empty])
+    want = [1.0, 2.0, 0.1, 0.2, 3.0, -3.0, 0.5, 0.5, -0.3, 0.4, *empty]
+    assert torch.allclose(relative_obs(obs), torch.tensor([want]))
+
+
+def test_relative_obs_sees_only_p_i_move_when_everything_moves() -> None:
+    env = FMAEnv(FMAConfig(), num_envs=3, seed=0)
+    env.reset(0)
+    obs = env.observe_team(env.state.pattern)[0]
+    shifted = obs.clone()
+    own, slots = shifted[..., :6], shifted[..., 6:].unflatten(-1, (-1, 4))
+    filled = slots.ne(0).any(-1, keepdim=True)
+    own[..., 0:2] += torch.tensor([3.0, -2.0])
+    own[..., 4:6] += torch.tensor([3.0, -2.0])
+    slots[..., 0:2] += torch.where(filled, torch.tensor([3.0, -2.0]), 0.0)
+    shifted = torch.cat([own, slots.flatten(-2)], -1)
+    a, b = relative_obs(obs), relative_obs(shifted)
+    assert torch.allclose(a[..., 2:], b[..., 2:], atol=1e-5)
+    assert torch.allclose(b[..., 0:2] - a[..., 0:2], torch.tensor([3.0, -2.0]), atol=1e-5)
+    empty = ~filled.expand_as(slots).flatten(-2)
+    assert bool(filled.any()) and bool(empty.any())  # the episode start has both kinds of slot
+    assert torch.equal(b[..., 6:][empty], torch.zeros(int(empty.sum())))
+
+
+def test_centred_state_by_hand() -> None:
+    # two agents at (1, 0) and (3, 2) with velocities, the adversary at (0, 5) moving (0.1, 0)
+    state = torch.tensor([[1.0, 0.0, 0.5, 0.0, 3.0, 2.0, 0.0, -0.5, 0.0, 5.0, 0.1, 0.0]])
+    want = [2.0, 1.0, -1.0, -1.0, 0.5, 0.0, 1.0, 1.0, 0.0, -0.5, -2.0, 4.0, 0.1, 0.0]
+    assert torch.allclose(centred_state(state), torch.tensor([want]))
+
+
+@pytest.mark.parametrize("inputs", ["raw", "relative"])
+def test_networks_take_their_inputs_through_the_transform(inputs: str) -> None:
+    env = FMAConfig()
+    torch.manual_seed(0)
+    actor = GaussianActor(env.team_obs_dim, 2, (8,), init_log_std=0.0, inputs=inputs)
+    critic = Critic(env.state_dim, (8,), heads=env.num_agents, inputs=inputs)
+    obs, state = torch.randn(5, env.team_obs_dim), torch.randn(5, env.state_dim)
+    seen = relative_obs(obs) if inputs == "relative" else obs
+    assert torch.equal(actor(obs), actor.mean(actor.obs_norm.normalize(seen)))
+    assert critic(state).shape == (5, env.num_agents)
+    assert actor.spec()["inputs"] == inputs
+    with pytest.raises(ValueError, match="inputs='polar'"):
+        GaussianActor(env.team_obs_dim, 2, (8,), init_log_std=0.0, inputs="polar")
+
+
+@pytest.mark.parametrize("features", ["o", "o+rule"])
+def test_pi_f_makes_only_the_o_i_part_of_h_i_relative(features: str) -> None:
+    env = FMAEnv(FMAConfig(), num_envs=2, seed=0)
+    env.reset(0)
+    h = division_features(env, features)
+    pi_f = DivisionPolicy(division_feature_dim(8, 2, features), 2, (8,), features, "relative")
+    o_dim = 6 + 4 * 7
+    seen = pi_f.features_of(h)
+    assert torch.equal(seen[..., :o_dim], relative_obs(h[..., :o_dim]))
+    assert torch.equal(seen[..., o_dim:], h[..., o_dim:])
+    copy = DivisionPolicy.from_spec(pi_f.spec(), pi_f.state_dict())
+    assert copy.inputs == "relative" and torch.equal(copy(h), pi_f(h))
+    old = {k: v for k, v in pi_f.spec().items() if k != "inputs"}  # a record from before
+    assert DivisionPolicy.from_spec(old).inputs == "raw"
