@@ -170,20 +170,22 @@ PRESETS: dict[str, Preset] = {
     "paper": _preset(
         "paper",
         env=FMAConfig(),
-        teacher8=MAPPOConfig(total_env_steps=3_000_000),
+        teacher8=MAPPOConfig(total_env_steps=1_000_000, inputs="relative"),
         teacher4=MAPPOConfig(total_env_steps=1_000_000),
-        distill=DistillConfig(),
+        distill=DistillConfig(inputs="relative"),
         imitate=ImitateConfig(),
-        finetune_mappo={"total_env_steps": 500_000},
+        finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
         seconds=_seconds(1140, 380, 240, 60, 200, 200, 45, 30),
     ),
     "quick": _preset(
         "quick",
         env=FMAConfig(),
-        teacher8=MAPPOConfig(total_env_steps=1_000_000),
+        teacher8=MAPPOConfig(total_env_steps=1_000_000, inputs="relative"),
         teacher4=MAPPOConfig(total_env_steps=500_000),
-        distill=DistillConfig(episodes_per_teacher=96, capacity=153_600, epochs=30),
+        distill=DistillConfig(
+            episodes_per_teacher=96, capacity=153_600, epochs=30, inputs="relative"
+        ),
         imitate=ImitateConfig(episodes=128, epochs=20),
         finetune_mappo={"total_env_steps": 200_000},
         episodes=600,
