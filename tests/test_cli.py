@@ -250,22 +250,24 @@ def test_deprecated_command_runs_the_new_one(trained, capsys) -> None:
     assert trained["teacher"].formation == 8
 
 
-def test_reproduce_passes_device_and_seed(monkeypatch, tmp_path, capsys) -> None:
+def test_reproduce_passes_device_seed_and_jobs(monkeypatch, tmp_path, capsys) -> None:
     import iamappo.pipeline.reproduce as pipeline
 
     calls = []
 
-    def reproduce(root, preset, seed=0, progress=True, device="cpu", task=None):
-        calls.append((root, preset, seed, device, task))
+    def reproduce(root, preset, seed=0, progress=True, device="cpu", task=None, jobs=1):
+        calls.append((root, preset, seed, device, task, jobs))
         (tmp_path / "report.md").write_text("# r\n\n## The paper's claims\n\nclaims here\n\n## x\n")
         return tmp_path
 
     monkeypatch.setattr(pipeline, "reproduce", reproduce)
     rc, out, _ = run(["reproduce", "--preset", "smoke", "--seed", "3", "--device", "meta"], capsys)
-    assert rc == 0 and calls == [("runs/smoke-seed3", "smoke", 3, "meta", None)]
+    assert rc == 0 and calls == [("runs/smoke-seed3", "smoke", 3, "meta", None, 1)]
     assert "claims here" in out and "report.md" in out
-    rc, _, _ = run(["reproduce", "--preset", "smoke", "--task", "mpe-0.1s"], capsys)
-    assert rc == 0 and calls[-1] == ("runs/smoke", "smoke", 0, "cpu", "mpe-0.1s")
+    rc, _, _ = run(["reproduce", "--preset", "smoke", "--task", "mpe-0.1s", "--jobs", "2"], capsys)
+    assert rc == 0 and calls[-1] == ("runs/smoke", "smoke", 0, "cpu", "mpe-0.1s", 2)
+    rc, _, err = run(["reproduce", "--preset", "smoke", "--jobs", "0"], capsys)
+    assert rc == 2 and "--jobs" in err
 
 
 def test_task_flag_sets_the_named_reading_of_the_task(tmp_path, capsys) -> None:

@@ -14,7 +14,7 @@ from test_locks import elsewhere, held_elsewhere
 
 from iamappo.cli import main
 from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact
-from iamappo.common.errors import CheckpointError, LockError, TrainingError
+from iamappo.common.errors import CheckpointError, ConfigError, LockError, TrainingError
 from iamappo.common.lock import LOCK
 from iamappo.evaluation.evaluate import evaluate_methods, read_metrics, write
 from iamappo.evaluation.methods import METHODS, Artifacts
@@ -95,6 +95,35 @@ def test_a_second_run_reruns_nothing(smoke_run: Path, tmp_path: Path) -> None:
     assert again.ran == []
 
 
+def test_stages_side_by_side_make_the_run_that_one_by_one_would(
+    smoke_run: Path, tmp_path: Path
+) -> None:
+    root = tmp_path / "side"
+    side = Pipeline(root, SMOKE, progress=False, jobs=2)
+    side.run()
+    assert sorted(side.ran) == sorted(STAGES)
+    for name in STAGES:  # the same configs and upstream links as the one-by-one run's
+        mine, theirs = read_artifact(root / name), read_artifact(smoke_run / name)
+        assert (mine.config, mine.env) == (theirs.config, theirs.env), name
+        assert mine.upstream.keys() == theirs.upstream.keys(), name
+    again = Pipeline(root, SMOKE, progress=False)  # and one by one, it is all cached
+    again.run()
+    assert again.ran == []
+    assert elsewhere(root, *(root / name for name in STAGES)).returncode == 0
+
+
+def test_a_stage_that_fails_side_by_side_stops_the_run_with_its_error(tmp_path: Path) -> None:
+    root = tmp_path / "side"
+    with (
+        held_elsewhere(root / "teacher4") as other,
+        pytest.raises(LockError, match=rf"in use by process {other.pid}\b"),
+    ):
+        Pipeline(root, SMOKE, progress=False, jobs=2).run()
+    assert not (root / "distill").exists()  # nothing downstream of the failure started
+    with pytest.raises(ConfigError, match="jobs=0"):
+        Pipeline(root, SMOKE, progress=False, jobs=0)
+
+
 def test_a_changed_parameter_reruns_its_stage_and_what_depends_on_it(
     smoke_run: Path, tmp_path: Path
 ) -> None:
@@ -146,6 +175,12 @@ def test_a_stage_interrupted_under_another_configuration_starts_again(
     assert pipeline.ran == list(STAGES[1:])
     rows = (root / "teacher4" / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 15  # 2,400 env-steps of 160 each, none left from the first run
+
+
+def test_the_eta_side_by_side_is_the_longest_chain_of_stages() -> None:
+    # smoke: teacher 2 s, distill 2, imitate 1 then finetune_il 2, evaluate 2, report 8
+    assert SMOKE.eta_minutes() == pytest.approx(21 / 60)
+    assert SMOKE.eta_minutes(jobs=2) == pytest.approx(17 * 1.2 / 60)
 
 
 def test_seeds_reach_every_stage() -> None:

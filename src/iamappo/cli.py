@@ -240,10 +240,12 @@ def _reproduce(args: argparse.Namespace) -> None:
     from iamappo.pipeline.reproduce import reproduce
 
     out = args.out or f"runs/{args.preset}" + (f"-seed{args.seed}" if args.seed else "")
-    eta = preset(args.preset).eta_minutes()
+    eta = preset(args.preset).eta_minutes(args.jobs)
     took = f"{eta:.0f} min" if eta >= 2 else f"{eta * 60:.0f} s"
     print(f"preset {args.preset}: about {took} on 2 CPU cores, into {out}")
-    report = reproduce(out, args.preset, seed=args.seed, device=args.device, task=args.task)
+    report = reproduce(
+        out, args.preset, seed=args.seed, device=args.device, task=args.task, jobs=args.jobs
+    )
     text = (report / "report.md").read_text(encoding="utf-8")
     _, found, rest = text.partition("## The paper's claims")
     if found:
@@ -841,6 +843,14 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
         help="run directory (default: runs/PRESET, or runs/PRESET-seedS)",
     )
     p.add_argument("--seed", type=_seed, default=0, help="seed of every stage")
+    p.add_argument(
+        "--jobs",
+        type=_at_least(1),
+        default=1,
+        help="stages run side by side, each in its own process with CPUs/JOBS torch threads "
+        "(teacher8 with teacher4, finetune_ce with imitate and finetune_il); 2 on a 2-core "
+        "machine takes about two thirds of the time of 1",
+    )
     _task_arg(p)
     _device(p, what="every stage trains and evaluates on")
 

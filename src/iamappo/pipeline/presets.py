@@ -16,6 +16,10 @@ from iamappo.stages.finetune import FinetuneConfig
 from iamappo.stages.imitate import ImitateConfig
 from iamappo.stages.teacher import TeacherConfig
 
+ONE_THREAD = 1.2
+"""Training on one torch thread is this much slower than on two (env-steps per second at the
+paper's batch, 2,170 against 2,600 on the 2-core machine; docs/benchmarks.md)."""
+
 EVAL_SEED = 12345
 """Evaluation episodes use seed 12345 + the run's seed: never a training seed."""
 
@@ -104,9 +108,17 @@ class Preset:
                 )
         return changed
 
-    def eta_minutes(self) -> float:
-        """The preset's rough wall time in minutes on 2 CPU cores."""
-        return math.fsum(self.seconds.values()) / 60
+    def eta_minutes(self, jobs: int = 1) -> float:
+        """The preset's rough wall time in minutes on 2 CPU cores, its stages one after the
+        other (``jobs=1``) or side by side: then the longest chain of :data:`UPSTREAM`, each
+        stage :data:`ONE_THREAD` times slower on its one core."""
+        if jobs == 1:
+            return math.fsum(self.seconds.values()) / 60
+        done: dict[str, float] = {}
+        for name in STAGES:  # in order: every stage's upstream comes before it
+            start = max((done[u] for u in UPSTREAM[name]), default=0.0)
+            done[name] = start + self.seconds[name] * ONE_THREAD
+        return max(done.values()) / 60
 
 
 def _preset(
@@ -176,12 +188,12 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(),
         finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
-        seconds=_seconds(1140, 380, 240, 60, 200, 200, 45, 30),
+        seconds=_seconds(385, 380, 240, 60, 600, 600, 50, 30),
     ),
     "quick": _preset(
         "quick",
         env=FMAConfig(),
-        teacher8=MAPPOConfig(total_env_steps=1_000_000, inputs="relative"),
+        teacher8=MAPPOConfig(total_env_steps=500_000, inputs="relative"),
         teacher4=MAPPOConfig(total_env_steps=500_000),
         distill=DistillConfig(
             episodes_per_teacher=96, capacity=153_600, epochs=30, inputs="relative"
@@ -189,7 +201,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(episodes=128, epochs=20),
         finetune_mappo={"total_env_steps": 200_000},
         episodes=600,
-        seconds=_seconds(379, 194, 45, 18, 70, 78, 50, 32),
+        seconds=_seconds(195, 194, 45, 18, 70, 78, 50, 32),
     ),
     "smoke": _preset(
         "smoke",

@@ -22,6 +22,10 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
+import os
+import pickle
+import queue
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -29,7 +33,7 @@ from typing import Any
 from tqdm import tqdm
 
 from iamappo.common.artifact import RECORD, has_artifact, read_artifact
-from iamappo.common.errors import CheckpointError, ConfigError, ConfigMismatchError
+from iamappo.common.errors import CheckpointError, ConfigError, ConfigMismatchError, TrainingError
 from iamappo.common.files import write_atomic
 from iamappo.common.lock import clear, holding
 from iamappo.common.run import remove_leftovers
@@ -51,12 +55,20 @@ class Pipeline:
     """Runs the stages of one preset under ``root``, each cached by its record."""
 
     def __init__(
-        self, root: str | Path, preset: Preset, progress: bool = True, device: str = "cpu"
+        self,
+        root: str | Path,
+        preset: Preset,
+        progress: bool = True,
+        device: str = "cpu",
+        jobs: int = 1,
     ) -> None:
+        if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+            raise ConfigError(f"jobs={jobs!r}: must be an int >= 1 (stages run side by side)")
         self.root = Path(root)
         self.preset = preset.with_device(device)
         self.progress = progress
         self.device = device
+        self.jobs = jobs
         self.ran: list[str] = []  # stages that ran (not cached) in this call
         self.root.mkdir(parents=True, exist_ok=True)
 
@@ -171,7 +183,6 @@ class Pipeline:
     def _run_stages(self) -> dict[str, Path]:
         p, steps = self.preset, self._steps()
         total = sum(p.seconds.get(name, 1.0) for name in STAGES)
-        dirs: dict[str, Path] = {}
         with tqdm(
             total=total,
             disable=not self.progress,
@@ -180,11 +191,66 @@ class Pipeline:
             bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]",
             position=0,
         ) as bar:
-            for name in STAGES:
-                bar.set_description_str(f"reproduce {p.name}, stage {name}")
-                dirs[name] = steps[name]()
-                bar.update(p.seconds.get(name, 1.0))
-        return dirs
+            if self.jobs > 1:
+                self._run_side_by_side(bar)
+            else:
+                for name in STAGES:
+                    bar.set_description_str(f"reproduce {p.name}, stage {name}")
+                    steps[name]()
+                    bar.update(p.seconds.get(name, 1.0))
+        return {name: self.root / name for name in STAGES}
+
+    def _run_side_by_side(self, bar: tqdm) -> None:
+        """Every stage in its own process, up to ``jobs`` at once, each started as soon as its
+        upstream stages have finished, each with ``cpu_count // jobs`` torch threads (at least
+        one). The first failure stops the others and is raised here."""
+        context = multiprocessing.get_context("spawn")
+        threads = max(1, (os.cpu_count() or 1) // self.jobs)
+        results = context.Queue()
+        todo, finished = list(STAGES), set()
+        running: dict[str, multiprocessing.process.BaseProcess] = {}
+        try:
+            while todo or running:
+                for name in [s for s in todo if finished.issuperset(UPSTREAM[s])]:
+                    if len(running) == self.jobs:
+                        break
+                    args = (str(self.root), self.preset, name, self.device, threads, results)
+                    running[name] = context.Process(target=_stage_process, args=args)
+                    running[name].start()
+                    todo.remove(name)
+                bar.set_description_str(f"reproduce {self.preset.name}, {', '.join(running)}")
+                name, ran, error = self._next_result(results, running)
+                running.pop(name).join()
+                if error is not None:
+                    raise error
+                finished.add(name)
+                self.ran += [name] if ran else []
+                bar.update(self.preset.seconds.get(name, 1.0))
+        finally:
+            for process in running.values():
+                process.terminate()
+                process.join()
+
+    @staticmethod
+    def _next_result(
+        results: Any, running: Mapping[str, multiprocessing.process.BaseProcess]
+    ) -> tuple[str, bool, BaseException | None]:
+        """The next (stage, ran, error) a stage process reports; a process that died without
+        reporting (killed, out of memory) is reported as a TrainingError."""
+        while True:
+            try:
+                return results.get(timeout=1.0)
+            except queue.Empty:
+                for name, process in running.items():
+                    if not process.is_alive() and process.exitcode != 0:
+                        return (
+                            name,
+                            False,
+                            TrainingError(
+                                f"stage {name}'s process died (exit code {process.exitcode}); run "
+                                "the same command again to resume it"
+                            ),
+                        )
 
     def _teacher(self, name: str, config: teacher.TeacherConfig) -> Path:
         return self.stage(
@@ -250,6 +316,26 @@ class Pipeline:
         )
 
 
+def _stage_process(
+    root: str, chosen: Preset, name: str, device: str, threads: int, results: Any
+) -> None:
+    """A stage process of :meth:`Pipeline._run_side_by_side`: stage ``name`` with ``threads``
+    torch threads; reports ``(name, ran, error)`` on ``results``."""
+    import torch
+
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    torch.set_num_threads(threads)
+    try:
+        ran = Pipeline(root, chosen, progress=False, device=device).run_stage(name)
+        results.put((name, ran, None))
+    except Exception as err:  # the parent raises it; one that cannot be pickled, as text
+        try:
+            pickle.dumps(err)
+        except Exception:
+            err = TrainingError(f"stage {name}: {type(err).__name__}: {err}")
+        results.put((name, False, err))
+
+
 def reproduce(
     root: str | Path,
     preset_name: str = "quick",
@@ -257,13 +343,15 @@ def reproduce(
     progress: bool = True,
     device: str = "cpu",
     task: str | None = None,
+    jobs: int = 1,
 ) -> Path:
     """Run (or resume) every stage of preset ``preset_name`` under ``root``, on the named
-    ``task`` of ``iamappo.env.TASKS`` (None: the preset's); returns ``root/report``."""
+    ``task`` of ``iamappo.env.TASKS`` (None: the preset's), with up to ``jobs`` stages side by
+    side (each in its own process; see :class:`Pipeline`); returns ``root/report``."""
     chosen = preset(preset_name).with_seed(seed)
     if task is not None:
         chosen = chosen.override(task_overrides(task))
-    return Pipeline(root, chosen, progress=progress, device=device).run()["report"]
+    return Pipeline(root, chosen, progress=progress, device=device, jobs=jobs).run()["report"]
 
 
 def refuse_stage_of_run(out: str | Path, option: str = "--out") -> None:
