@@ -79,7 +79,9 @@ def teachers(tmp_path: Path) -> dict[int, Path]:
 
 # ---- config ----
 def test_config_errors_name_the_field() -> None:
-    for field, value in [("capacity", 0), ("lr", 0.0), ("batch_size", 0), ("hidden_sizes", [])]:
+    bad = [("capacity", 0), ("lr", 0.0), ("batch_size", 0), ("hidden_sizes", [])]
+    bad += [("dagger_rounds", -1), ("dagger_rounds", 50), ("dagger_episodes", 0)]
+    for field, value in bad:
         with pytest.raises(ConfigError, match=rf"DistillConfig\.{field}="):
             DistillConfig(**{field: value})
     with pytest.raises(ConfigError, match="unknown DistillConfig field"):
@@ -273,10 +275,39 @@ def test_a_resume_on_other_data_is_refused(
         distill.train(config, teachers, out, resume=True, progress=False)
 
 
-def test_resume_after_an_interruption_equals_an_uninterrupted_run(
-    teachers: dict[int, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+def test_dagger_labels_the_students_own_states_with_the_teacher_of_each_pattern(
+    teachers: dict[int, Path],
 ) -> None:
-    config = TINY.replace(epochs=7, checkpoint_every=2)
+    loaded = load_teachers(list(teachers.values()))
+    torch.manual_seed(0)
+    student = GaussianActor(ENV.team_obs_dim, 2, (16,), init_log_std=0.0)
+    obs, action = distill.student_states(loaded, student, episodes=3, num_envs=2, seed=5)
+    block = 3 * ENV.episode_length * ENV.num_agents  # per rule: F8, F4, then the central rule
+    assert obs.shape == (3 * block, ENV.team_obs_dim) and action.shape == (3 * block, 2)
+    with torch.no_grad():
+        by8, by4 = loaded.actors[8](obs), loaded.actors[4](obs)
+        assert torch.equal(action[:block], by8[:block])
+        assert torch.equal(action[block : 2 * block], by4[block : 2 * block])
+        central = action[2 * block :]
+        from8 = (central == by8[2 * block :]).all(-1)
+        assert bool((from8 | (central == by4[2 * block :]).all(-1)).all())
+    # the states are the student's: its first step is the seeded start, then its own actions
+    env = FMAEnv(ENV, num_envs=2, seed=5)
+    pattern = torch.full_like(env.state.pattern, 8)
+    h = env.observe_team(pattern)[0]
+    assert torch.equal(obs[: 2 * ENV.num_agents], h.flatten(0, 1))
+    with torch.no_grad():
+        env.step(student(h), pattern)
+    second = env.observe_team(pattern)[0].flatten(0, 1)
+    assert torch.equal(obs[2 * ENV.num_agents : 4 * ENV.num_agents], second)
+
+
+@pytest.mark.parametrize("rounds", [0, 2])
+def test_resume_after_an_interruption_equals_an_uninterrupted_run(
+    rounds: int, teachers: dict[int, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # with DAgger, rounds start at epochs 2 and 4: the kill comes after the second
+    config = TINY.replace(epochs=7, checkpoint_every=2, dagger_rounds=rounds, dagger_episodes=4)
     whole = distill.train(config, teachers, tmp_path / "whole", progress=False)
 
     epoch = distill._epoch

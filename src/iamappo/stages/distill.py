@@ -43,7 +43,7 @@ from iamappo.common.run import Run, restore, snapshot
 from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
 from iamappo.hierarchy.rollout import Policy, actor_policy, evaluate_policy, rollout, summarise
-from iamappo.hierarchy.rules import fixed_rule
+from iamappo.hierarchy.rules import fixed_rule, make_rule
 from iamappo.stages import teacher
 from iamappo.stages.teacher import TeacherConfig
 
@@ -74,6 +74,14 @@ class DistillConfig(ConfigBase):
     held-out episodes are played without noise."""
     epochs: int = 50
     """Passes over the replay memory."""
+    dagger_rounds: int = 0
+    """Rounds of the student's own states (DAgger; 0: the paper's distillation). Round r starts
+    at epoch r x epochs // (rounds + 1): the student, acting with its mean, plays
+    ``dagger_episodes`` episodes in each fixed formation and as many under the central rule;
+    every agent-step is labelled with the mean action of the teacher of the pattern it holds,
+    and the pairs join the training set for the remaining epochs."""
+    dagger_episodes: int = 64
+    """Episodes per round, per fixed formation and under the central rule."""
     batch_size: int = 1024
     """Pairs per gradient step, all formations mixed, drawn without replacement per epoch."""
     lr: float = 1e-3
@@ -100,6 +108,13 @@ class DistillConfig(ConfigBase):
             need(getattr(self, name) >= 1, name, "must be >= 1")
         for name in ("epochs", "batch_size", "checkpoint_every", "keep_checkpoints"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
+        need(self.dagger_rounds >= 0, "dagger_rounds", "must be >= 0 (0: no DAgger)")
+        need(
+            self.dagger_rounds < self.epochs,
+            "dagger_rounds",
+            f"must be below epochs={self.epochs}: each round needs an epoch after it",
+        )
+        need(self.dagger_episodes >= 1, "dagger_episodes", "must be >= 1")
         need(self.lr > 0, "lr", "must be > 0")
         need(self.noise >= 0, "noise", "must be >= 0")
         need(
@@ -290,6 +305,61 @@ def _recorder(
     return recording
 
 
+class StudentPairs:
+    """The DAgger pairs (h'_i, a) collected so far, and how many rounds they hold; checkpointed
+    with the run (``state_dict`` / ``load_state_dict``) so a resumed run trains on the same data."""
+
+    def __init__(self, obs_dim: int, device: str | torch.device) -> None:
+        self.obs = torch.zeros((0, obs_dim), device=device)
+        self.action = torch.zeros((0, 2), device=device)
+        self.rounds = 0
+
+    def add(self, obs: torch.Tensor, action: torch.Tensor) -> None:
+        self.obs, self.action = torch.cat([self.obs, obs]), torch.cat([self.action, action])
+        self.rounds += 1
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {"obs": self.obs, "action": self.action, "rounds": torch.tensor(self.rounds)}
+
+    def load_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
+        self.obs, self.action = state["obs"], state["action"]
+        self.rounds = int(state["rounds"])
+
+
+def student_states(
+    teachers: Teachers, student: GaussianActor, episodes: int, num_envs: int, seed: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One DAgger round: ``(h'_i [M, obs_dim], a [M, 2])`` of the student acting with its mean
+    in each fixed formation and under the central rule, ``episodes`` episodes each, every
+    agent-step labelled with the mean action of the teacher of the pattern it holds."""
+    env = FMAEnv(teachers.env, num_envs=min(num_envs, episodes), device=teachers.device)
+    obs_parts: list[torch.Tensor] = []
+    action_parts: list[torch.Tensor] = []
+    act = actor_policy(student)
+
+    def labelled(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
+        h = env.observe_team(pattern)[0]
+        with torch.no_grad():
+            label = torch.zeros((*h.shape[:-1], 2), device=h.device)
+            for c, teacher_actor in teachers.actors.items():
+                label = torch.where((pattern == c).unsqueeze(-1), teacher_actor(h), label)
+        obs_parts.append(h.flatten(0, 1))
+        action_parts.append(label.flatten(0, 1))
+        return act(env, pattern)
+
+    rules = [fixed_rule(c) for c in teachers.actors] + [make_rule("ce")]
+    for k, rule in enumerate(rules):
+        for start in range(0, episodes, env.num_envs):
+            kept = min(env.num_envs, episodes - start)
+            before = len(obs_parts)
+            rollout(env, labelled, rule, seed=seed + k if start == 0 else None)
+            if kept < env.num_envs:  # the last batch may play more envs than it needs
+                rows = kept * teachers.env.num_agents
+                for i in range(before, len(obs_parts)):
+                    obs_parts[i], action_parts[i] = obs_parts[i][:rows], action_parts[i][:rows]
+    return torch.cat(obs_parts), torch.cat(action_parts)
+
+
 def distillation_loss(student_mean: torch.Tensor, teacher_action: torch.Tensor) -> torch.Tensor:
     """eq. (distillation update): mean over pairs and action dims of (mu_s - clip(a_c))^2.
 
@@ -361,14 +431,28 @@ def train(
         checkpoint_every=config.checkpoint_every,
         keep_checkpoints=config.keep_checkpoints,
     )
-    parts = {"student": student, "optimizer": optimizer, "order_rng": order_rng}
+    parts: dict[str, Any] = {"student": student, "optimizer": optimizer, "order_rng": order_rng}
+    pairs = StudentPairs(obs.shape[-1], obs.device)
+    if config.dagger_rounds:
+        parts["dagger"] = pairs
     if run.restored is not None:
         restore(run.restored, parts)
+    starts = [
+        r * config.epochs // (config.dagger_rounds + 1) for r in range(1, config.dagger_rounds + 1)
+    ]
 
     with run:
         # update: epochs of minibatch steps on the MSE of eq. (distillation update)
         while not run.finished:
-            loss = _epoch(student, optimizer, obs, target, config.batch_size, order_rng)
+            if pairs.rounds < config.dagger_rounds and run.step >= starts[pairs.rounds]:
+                seed = config.seed + 1000 * (pairs.rounds + 1)  # never a collection seed above
+                pairs.add(
+                    *student_states(
+                        teachers, student, config.dagger_episodes, config.num_envs, seed
+                    )
+                )
+            data = (torch.cat([obs, pairs.obs]), torch.cat([target, pairs.action]))
+            loss = _epoch(student, optimizer, *data, config.batch_size, order_rng)
             metrics = {"loss/distill": loss, **_holdout_metrics(student, holdout)}
             run.advance(metrics, state=lambda: snapshot(parts), postfix={"loss": f"{loss:.2e}"})
     write_artifact(
