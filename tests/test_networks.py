@@ -7,7 +7,14 @@ import torch
 from iamappo.common import networks
 from iamappo.common.networks import Critic, GaussianActor, centred_state, relative_obs
 from iamappo.env import FMAConfig, FMAEnv, core
-from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim, division_features
+from iamappo.hierarchy.rules import (
+    DivisionPolicy,
+    division_feature_dim,
+    division_features,
+    fixed_rule,
+)
+from iamappo.mappo import MAPPOConfig
+from iamappo.mappo.trainer import MAPPO, Task, collect_rollout
 
 
 def test_the_layout_is_the_environments() -> None:
@@ -59,6 +66,8 @@ def test_networks_take_their_inputs_through_the_transform(inputs: str) -> None:
     obs, state = torch.randn(5, env.team_obs_dim), torch.randn(5, env.state_dim)
     seen = relative_obs(obs) if inputs == "relative" else obs
     assert torch.equal(actor(obs), actor.mean(actor.obs_norm.normalize(seen)))
+    state_seen = centred_state(state) if inputs == "relative" else state
+    assert torch.equal(critic(state), critic.value(critic.state_norm.normalize(state_seen)))
     assert critic(state).shape == (5, env.num_agents)
     assert actor.spec()["inputs"] == inputs
     with pytest.raises(ValueError, match="inputs='polar'"):
@@ -79,3 +88,15 @@ def test_pi_f_makes_only_the_o_i_part_of_h_i_relative(features: str) -> None:
     assert copy.inputs == "relative" and torch.equal(copy(h), pi_f(h))
     old = {k: v for k, v in pi_f.spec().items() if k != "inputs"}  # a record from before
     assert DivisionPolicy.from_spec(old).inputs == "raw"
+
+
+def test_the_statistics_are_fitted_on_what_the_networks_see() -> None:
+    env = FMAEnv(FMAConfig(), num_envs=4, seed=0)
+    config = MAPPOConfig(inputs="relative", hidden_sizes=(8,), update_epochs=1, num_minibatches=1)
+    learner = MAPPO(env.config.team_obs_dim, env.config.state_dim, env.config.num_agents, config)
+    rollout, _ = collect_rollout(env, learner, Task(division=fixed_rule(8)), steps=6)
+    learner.update(rollout)  # the first update: the statistics are this rollout's alone
+    want_obs = relative_obs(rollout.obs).flatten(0, 2).double().mean(0)
+    want_state = centred_state(rollout.state).flatten(0, 1).double().mean(0)
+    assert torch.allclose(learner.actor.obs_norm.mean, want_obs, atol=1e-5)
+    assert torch.allclose(learner.critic.state_norm.mean, want_state, atol=1e-5)

@@ -138,6 +138,24 @@ def test_a_changed_parameter_reruns_its_stage_and_what_depends_on_it(
     assert pipeline.ran == list(STAGES[2:])
 
 
+def test_a_record_from_before_a_config_field_existed_is_still_cached(
+    smoke_run: Path, tmp_path: Path
+) -> None:
+    root = copy(smoke_run, tmp_path)
+    record = root / "teacher8" / RECORD
+    doc = json.loads(record.read_text())
+    del doc["config"]["mappo"]["inputs"]  # as written before the field was added
+    record.write_text(json.dumps(doc))
+    again = Pipeline(root, SMOKE, progress=False)
+    again.run()
+    assert again.ran == []
+    doc["config"]["mappo"]["inputs"] = "relative"  # a value other than the default is a change
+    record.write_text(json.dumps(doc))
+    again = Pipeline(root, SMOKE, progress=False)
+    again.run()
+    assert again.ran == ["teacher8"]  # retrained to the same files: nothing downstream moves
+
+
 def test_a_stage_replaced_behind_the_cache_is_run_again(smoke_run: Path, tmp_path: Path) -> None:
     root = copy(smoke_run, tmp_path)
     weights = root / "teacher4" / WEIGHTS

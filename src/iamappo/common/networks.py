@@ -44,8 +44,10 @@ class RunningMeanStd(nn.Module):
 
 INPUTS = ("raw", "relative")
 """What a network computes on before its running normalisation: ``raw``, the observation as the
-environment gives it (the paper's); ``relative``, every position in it made relative (see
-:func:`relative_obs` and :func:`centred_state`). Both are functions of the same input."""
+environment gives it (the paper's); ``relative``, the other positions seen from the agent's own
+(actor, :func:`relative_obs`) or the agents' from their centre (critic, :func:`centred_state`),
+with the agent's own position and the centre kept as they are. Both are functions of the same
+input."""
 
 OWN_DIM, SLOT_DIM = 6, 4
 """The observation layout these networks read (``iamappo.env.core``'s, checked by the tests):

@@ -320,7 +320,12 @@ class DivisionPolicy(nn.Module):
         self.in_dim, self.num_formations, self.hidden = in_dim, num_formations, tuple(hidden)
         self.features, self.inputs = features, inputs
         extra = num_formations + 2 if features == "o+rule" else 0
-        others = (in_dim - OWN_DIM - num_formations - extra) // (SLOT_DIM + 1)  # N - 1
+        others, left = divmod(in_dim - OWN_DIM - num_formations - extra, SLOT_DIM + 1)  # N - 1
+        if left or others < 0:
+            raise ValueError(
+                f"in_dim={in_dim} is not the width of h_i for features={features!r} and "
+                f"{num_formations} formations (see division_feature_dim)"
+            )
         self.o_dim = OWN_DIM + SLOT_DIM * others
         self.obs_norm = RunningMeanStd((in_dim,))
         self.net = MLP(in_dim, hidden, num_formations, out_gain=0.01)

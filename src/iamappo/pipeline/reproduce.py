@@ -26,6 +26,8 @@ import multiprocessing
 import os
 import pickle
 import queue
+import signal
+import traceback
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -33,6 +35,7 @@ from typing import Any
 from tqdm import tqdm
 
 from iamappo.common.artifact import RECORD, has_artifact, read_artifact
+from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError, ConfigMismatchError, TrainingError
 from iamappo.common.files import write_atomic
 from iamappo.common.lock import clear, holding
@@ -75,7 +78,7 @@ class Pipeline:
     def stage(
         self,
         name: str,
-        config: Mapping[str, Any],
+        config: Mapping[str, Any] | ConfigBase,
         upstream: list[str],
         run: Callable[[Path, bool], Any],
     ) -> Path:
@@ -89,7 +92,7 @@ class Pipeline:
         fresh = not out.exists()
         with holding(out):  # the stage's own lock too: a library call may write it directly
             if has_artifact(out):
-                reason = self._stale(out, dict(config), ids)
+                reason = self._stale(out, config, ids)
                 if reason is None:
                     return out
                 log.info("%s: %s, running it again", name, reason)
@@ -116,13 +119,29 @@ class Pipeline:
         clear(out)
 
     @staticmethod
-    def _stale(out: Path, config: dict[str, Any], ids: dict[str, Any]) -> str | None:
-        """Why the record in ``out`` cannot be trusted for this run, or None."""
+    @staticmethod
+    def _stale(
+        out: Path, config: Mapping[str, Any] | ConfigBase, ids: dict[str, Any]
+    ) -> str | None:
+        """Why the record in ``out`` cannot be trusted for this run, or None.
+
+        A stage's config object is compared as the config its record describes, read back by
+        its own class, so a field added to the class since the record was written counts as
+        its default (a new field's default keeps the old behaviour); a plain mapping must be
+        equal as it is.
+        """
         try:
             record = read_artifact(out)
         except CheckpointError as err:
             return f"its record does not read back ({err})"
-        if record.config != config:
+        if isinstance(config, ConfigBase):
+            try:
+                same = type(config).from_dict(record.config) == config
+            except ConfigError:
+                same = False
+        else:
+            same = record.config == dict(config)
+        if not same:
             return "its configuration changed"
         if record.upstream != ids:
             return "an upstream artifact changed"
@@ -205,10 +224,11 @@ class Pipeline:
         upstream stages have finished, each with ``cpu_count // jobs`` torch threads (at least
         one). The first failure stops the others and is raised here."""
         context = multiprocessing.get_context("spawn")
-        threads = max(1, (os.cpu_count() or 1) // self.jobs)
+        threads = max(1, len(os.sched_getaffinity(0)) // self.jobs)
         results = context.Queue()
         todo, finished = list(STAGES), set()
         running: dict[str, multiprocessing.process.BaseProcess] = {}
+        previous = signal.signal(signal.SIGTERM, _interrupt)  # so that `finally` stops them
         try:
             while todo or running:
                 for name in [s for s in todo if finished.issuperset(UPSTREAM[s])]:
@@ -227,6 +247,7 @@ class Pipeline:
                 self.ran += [name] if ran else []
                 bar.update(self.preset.seconds.get(name, 1.0))
         finally:
+            signal.signal(signal.SIGTERM, previous)
             for process in running.values():
                 process.terminate()
                 process.join()
@@ -235,27 +256,32 @@ class Pipeline:
     def _next_result(
         results: Any, running: Mapping[str, multiprocessing.process.BaseProcess]
     ) -> tuple[str, bool, BaseException | None]:
-        """The next (stage, ran, error) a stage process reports; a process that died without
-        reporting (killed, out of memory) is reported as a TrainingError."""
+        """The next (stage, ran, error) a stage process reports, the error raised from the
+        process's traceback; a process that ended without reporting (killed, out of memory) is
+        reported as a TrainingError."""
         while True:
             try:
-                return results.get(timeout=1.0)
+                name, ran, error, trace = results.get(timeout=1.0)
             except queue.Empty:
-                for name, process in running.items():
-                    if not process.is_alive() and process.exitcode != 0:
-                        return (
-                            name,
-                            False,
-                            TrainingError(
-                                f"stage {name}'s process died (exit code {process.exitcode}); run "
-                                "the same command again to resume it"
-                            ),
-                        )
+                ended = [name for name, p in running.items() if not p.is_alive()]
+                if not ended:
+                    continue
+                try:  # a report sent just before its process ended
+                    name, ran, error, trace = results.get(timeout=1.0)
+                except queue.Empty:
+                    lost = TrainingError(
+                        f"stage {ended[0]}'s process ended without a result (exit code "
+                        f"{running[ended[0]].exitcode}); run the same command again to resume it"
+                    )
+                    return ended[0], False, lost
+            if error is not None:
+                error.__cause__ = TrainingError(f"in stage {name}'s process:\n{trace}")
+            return name, ran, error
 
     def _teacher(self, name: str, config: teacher.TeacherConfig) -> Path:
         return self.stage(
             name,
-            config.to_dict(),
+            config,
             [],
             lambda out, resume: teacher.train(config, out, resume, self.progress),
         )
@@ -265,7 +291,7 @@ class Pipeline:
         teachers = [self.root / "teacher8", self.root / "teacher4"]
         return self.stage(
             "distill",
-            config.to_dict(),
+            config,
             list(UPSTREAM["distill"]),
             lambda out, resume: distill.train(config, teachers, out, resume, self.progress),
         )
@@ -274,7 +300,7 @@ class Pipeline:
         config = self.preset.imitate
         return self.stage(
             "imitate",
-            config.to_dict(),
+            config,
             list(UPSTREAM["imitate"]),
             lambda out, resume: imitate.train(
                 config, self.root / "distill", out, resume, self.progress
@@ -285,7 +311,7 @@ class Pipeline:
         under = self.root / "imitate" if config.rule == "il" else None
         return self.stage(
             name,
-            config.to_dict(),
+            config,
             list(UPSTREAM[name]),
             lambda out, resume: finetune.train(
                 config, self.root / "distill", out, under, resume, self.progress
@@ -323,17 +349,21 @@ def _stage_process(
     torch threads; reports ``(name, ran, error)`` on ``results``."""
     import torch
 
-    os.environ["OMP_NUM_THREADS"] = str(threads)
     torch.set_num_threads(threads)
     try:
         ran = Pipeline(root, chosen, progress=False, device=device).run_stage(name)
-        results.put((name, ran, None))
-    except Exception as err:  # the parent raises it; one that cannot be pickled, as text
+        results.put((name, ran, None, ""))
+    except Exception as err:  # the parent raises it, with this process's traceback
+        trace = traceback.format_exc()
         try:
-            pickle.dumps(err)
+            pickle.loads(pickle.dumps(err))
         except Exception:
             err = TrainingError(f"stage {name}: {type(err).__name__}: {err}")
-        results.put((name, False, err))
+        results.put((name, False, err, trace))
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def reproduce(

@@ -264,11 +264,12 @@ def _schedule(
     window: int,
 ) -> tuple[list[tuple[str, int, str]], list[Failure]]:
     """Submit every stage of a (cell, seed) pipeline with its upstream stages as dependencies,
-    at most ``window`` pipelines at a time, in order (the next starts when one finishes, so an
-    interrupted sweep keeps the seeds it finished); wait for all, with one progress bar; return
-    the stages that ran and the failures."""
+    at most ``window`` pipelines at a time, seed by seed (every cell of a seed before the next
+    seed; the next pipeline starts when one finishes, so an interrupted sweep keeps the seeds it
+    finished); wait for all, with one progress bar; return the stages that ran and the
+    failures."""
     task = ray.remote(num_cpus=cpus, max_retries=1, retry_exceptions=True)(_run_stage)
-    queue = [(cell, seed) for cell in cells for seed in seeds]
+    queue = [(cell, seed) for seed in seeds for cell in cells]  # seed by seed
     refs: dict[Any, tuple[str, int, str]] = {}
     left: dict[tuple[str, int], int] = {}  # stages of each submitted pipeline not yet done
 

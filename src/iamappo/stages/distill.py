@@ -322,7 +322,8 @@ class StudentPairs:
         return {"obs": self.obs, "action": self.action, "rounds": torch.tensor(self.rounds)}
 
     def load_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
-        self.obs, self.action = state["obs"], state["action"]
+        self.obs = state["obs"].to(self.obs.device)  # checkpoints load on the CPU
+        self.action = state["action"].to(self.action.device)
         self.rounds = int(state["rounds"])
 
 
@@ -451,7 +452,9 @@ def train(
                         teachers, student, config.dagger_episodes, config.num_envs, seed
                     )
                 )
-            data = (torch.cat([obs, pairs.obs]), torch.cat([target, pairs.action]))
+            data = (obs, target)
+            if pairs.rounds:
+                data = (torch.cat([obs, pairs.obs]), torch.cat([target, pairs.action]))
             loss = _epoch(student, optimizer, *data, config.batch_size, order_rng)
             metrics = {"loss/distill": loss, **_holdout_metrics(student, holdout)}
             run.advance(metrics, state=lambda: snapshot(parts), postfix={"loss": f"{loss:.2e}"})
