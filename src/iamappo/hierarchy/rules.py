@@ -321,7 +321,7 @@ class DivisionPolicy(nn.Module):
         self.features, self.inputs = features, inputs
         extra = num_formations + 2 if features == "o+rule" else 0
         others, left = divmod(in_dim - OWN_DIM - num_formations - extra, SLOT_DIM + 1)  # N - 1
-        if left or others < 0:
+        if inputs == "relative" and (left or others < 0):  # it must find o_i in h_i
             raise ValueError(
                 f"in_dim={in_dim} is not the width of h_i for features={features!r} and "
                 f"{num_formations} formations (see division_feature_dim)"
