@@ -24,7 +24,6 @@ import json
 import logging
 import multiprocessing
 import os
-import pickle
 import queue
 import signal
 import traceback
@@ -34,6 +33,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from iamappo.common import errors
 from iamappo.common.artifact import RECORD, has_artifact, read_artifact
 from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError, ConfigMismatchError, TrainingError
@@ -274,9 +274,15 @@ class Pipeline:
                         f"{running[ended[0]].exitcode}); run the same command again to resume it"
                     )
                     return ended[0], False, lost
-            if error is not None:
-                error.__cause__ = TrainingError(f"in stage {name}'s process:\n{trace}")
-            return name, ran, error
+            if error is None:
+                return name, ran, None
+            kind, message = error  # one of the package's errors by name, else a TrainingError
+            raised = getattr(errors, kind, None)
+            if not (isinstance(raised, type) and issubclass(raised, Exception)):
+                raised, message = TrainingError, f"stage {name}: {kind}: {message}"
+            failure = raised(message)
+            failure.__cause__ = TrainingError(f"in stage {name}'s process:\n{trace}")
+            return name, ran, failure
 
     def _teacher(self, name: str, config: teacher.TeacherConfig) -> Path:
         return self.stage(
@@ -346,20 +352,16 @@ def _stage_process(
     root: str, chosen: Preset, name: str, device: str, threads: int, results: Any
 ) -> None:
     """A stage process of :meth:`Pipeline._run_side_by_side`: stage ``name`` with ``threads``
-    torch threads; reports ``(name, ran, error)`` on ``results``."""
+    torch threads; reports ``(name, ran, error, traceback)`` on ``results``, the error as
+    ``(class name, message)`` text, not a pickled object."""
     import torch
 
     torch.set_num_threads(threads)
     try:
         ran = Pipeline(root, chosen, progress=False, device=device).run_stage(name)
         results.put((name, ran, None, ""))
-    except Exception as err:  # the parent raises it, with this process's traceback
-        trace = traceback.format_exc()
-        try:
-            pickle.loads(pickle.dumps(err))
-        except Exception:
-            err = TrainingError(f"stage {name}: {type(err).__name__}: {err}")
-        results.put((name, False, err, trace))
+    except Exception as err:  # sent as text: the parent raises it, with this traceback
+        results.put((name, False, (type(err).__name__, str(err)), traceback.format_exc()))
 
 
 def _interrupt(signum: int, frame: Any) -> None:
