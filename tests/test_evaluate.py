@@ -21,6 +21,7 @@ from iamappo.common.networks import GaussianActor
 from iamappo.common.stats import mean_ci95
 from iamappo.env.config import FMAConfig
 from iamappo.evaluation import evaluate
+from iamappo.evaluation.demo import pick_episode
 from iamappo.evaluation.evaluate import (
     FILES,
     METRIC_FIELDS,
@@ -312,6 +313,27 @@ def test_a_method_without_its_artifact_is_refused_or_skipped(artifacts: Artifact
         evaluate_methods(only_student, ["CE"], episodes=1)
 
 
+def test_pick_episode_prefers_the_re_united_swarm_that_is_well_formed_longest() -> None:
+    f8, f4 = [8] * 8, [4] * 4 + [8] * 4
+    pattern = torch.tensor(
+        [
+            [f8, f8, f8, f8],
+            [f4, f4, f4, f8],
+            [f8, f4, f8, f8],
+            [f8, f8, f8, f8],
+        ]
+    )  # [T=4, B=4, N=8]: envs 0, 1, 2 split at t=1; 0 and 2 re-unite for 2 steps, 1 for 1
+    formed = torch.tensor([[1, 0, 0, 0], [0, 0, 1, 1], [0, 1, 1, 1], [1, 1, 1, 1]], dtype=bool).T
+    assert pick_episode(pattern, 8) == (0, True)  # most re-united steps, first on a tie
+    assert pick_episode(pattern, 8, formed) == (2, True)  # env 3 never splits, env 1 is shorter
+    formed[:, 1] = True
+    assert pick_episode(pattern, 8, formed) == (1, True)  # well-formed beats re-united longer
+    never = pattern.clone()
+    never[2:] = torch.tensor(f4)
+    assert pick_episode(never, 8, formed) == (0, False)  # none re-unites: the first that splits
+    assert pick_episode(torch.full((3, 2, 8), 8), 8) == (0, False)
+
+
 def test_render_method_writes_a_gif_of_every_frame_every_th_state(
     artifacts: Artifacts, tmp_path: Path
 ) -> None:
@@ -320,6 +342,8 @@ def test_render_method_writes_a_gif_of_every_frame_every_th_state(
     assert drawn.gif == tmp_path / "ia.gif" and drawn.frames == expected
     assert drawn.method == "IA" and 0 <= drawn.env_index < 4
     assert drawn.reunited <= drawn.split
+    steps_formed = drawn.formed * ENV.episode_length  # a share of the T steps
+    assert 0 <= drawn.formed <= 1 and steps_formed == pytest.approx(round(steps_formed))
     with Image.open(drawn.gif) as gif:
         assert gif.n_frames == expected
         assert gif.size == (960, 480)

@@ -25,12 +25,17 @@ class DemoResult:
     summary: dict[str, float]  # rollout.summarise of the B episodes
 
 
-def pick_episode(pattern: torch.Tensor, full: int) -> tuple[int, bool]:
-    """The env whose swarm, after its first split, is re-united (all agents in ``full``) for the
-    most steps; else the first env that splits; else env 0. Returns (env, re-united or not).
+def pick_episode(
+    pattern: torch.Tensor, full: int, formed: torch.Tensor | None = None
+) -> tuple[int, bool]:
+    """The env to draw: among those whose swarm splits and is re-united (all agents in ``full``)
+    afterwards, the one well-formed on the most steps (``formed``; without it every step counts
+    the same), ties broken by the most re-united steps; else the first env that splits; else env
+    0. Returns (env, re-united or not).
 
     Args:
         pattern: ``[T, B, N]`` patterns; ``full`` is the size of the united formation.
+        formed: ``[T, B]`` bool, the steps on which every group is within φ_f of its template.
     """
     united = (pattern == full).all(-1)  # [T, B]
     split = ~united
@@ -38,7 +43,9 @@ def pick_episode(pattern: torch.Tensor, full: int) -> tuple[int, bool]:
     steps = torch.arange(pattern.shape[0]).unsqueeze(-1)
     reunited = (united & (steps > first_split)).sum(0)  # [B]
     if bool((reunited > 0).any()):
-        return int(reunited.argmax()), True
+        shown = torch.zeros_like(reunited) if formed is None else formed.sum(0)
+        score = torch.where(reunited > 0, shown * (pattern.shape[0] + 1) + reunited, -1)
+        return int(score.argmax()), True
     return (int(split.any(0).float().argmax()) if bool(split.any()) else 0), False
 
 
@@ -59,7 +66,9 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     env = FMAEnv(config, num_envs=num_episodes, seed=seed)
     episode = rollout(env, heuristic_policy, central_rule, seed=seed, record=True)
-    index, both = pick_episode(episode.pattern, max(config.formations))
+    index, both = pick_episode(
+        episode.pattern, max(config.formations), episode.reward_of("R_f") == 0
+    )
     frames = [
         render_frame(config, env.tables, state, neighbours, index)
         for state, neighbours in list(zip(episode.states, episode.neighbours, strict=True))[

@@ -23,6 +23,7 @@ class Rendering:
     env_index: int  # which of the batch's envs was drawn
     split: bool  # whether its swarm split at least once
     reunited: bool  # whether it was re-united (all agents in the full formation) after a split
+    formed: float  # share of its steps on which every group is within φ_f of its template
     frames: int  # frames in the GIF
 
 
@@ -38,11 +39,12 @@ def render_method(
 ) -> Rendering:
     """Run ``num_envs`` seeded episodes of method ``name`` and save one of them as a GIF.
 
-    ``pick="split"`` draws the env whose swarm, after its first split, is re-united for the
-    most steps, else the first env that splits, else env 0 (:func:`~iamappo.evaluation.demo.
-    pick_episode`); an int draws that env. Every ``frame_every``-th state from the initial one
-    is a frame (``T // frame_every + 1`` frames), played at 20 / ``frame_every`` frames per
-    second, i.e. twice real time at dt = 0.1 s. The env configuration is the student's.
+    ``pick="split"`` draws, among the envs whose swarm splits and is re-united afterwards, the
+    one well-formed (R_f = 0) on the most steps (:func:`~iamappo.evaluation.demo.pick_episode`);
+    an int draws that env. Every ``frame_every``-th state from the initial one is a frame
+    (``T // frame_every + 1`` frames), played at 20 / ``frame_every`` frames per second, so
+    20 env steps per second of GIF: 20 times real time under task v2's 1 s step, twice real
+    time under ``mpe-0.1s``. The env configuration is the student's.
     """
     m = method(name)
     if frame_every < 1:
@@ -56,7 +58,8 @@ def render_method(
     episode = rollout(env, policy, rule, seed=seed, record=True)
     full = max(config.formations)
     pattern = episode.pattern.cpu()  # [T, B, N]
-    index = pick_episode(pattern, full)[0] if pick == "split" else pick
+    formed = (episode.reward_of("R_f") == 0).cpu()  # [T, B]
+    index = pick_episode(pattern, full, formed)[0] if pick == "split" else pick
     united = (pattern[:, index] == full).all(-1)  # [T]
     split = bool((~united).any())
     reunited = split and bool(united[int((~united).float().argmax()) :].any())
@@ -76,5 +79,6 @@ def render_method(
         env_index=index,
         split=split,
         reunited=reunited,
+        formed=float(formed[:, index].float().mean()),
         frames=len(frames),
     )

@@ -327,6 +327,7 @@ def write_report(
         shown=shown,
         env_index=gif.env_index,
         gif_seed=seed,
+        formed=gif.formed,
     )
     files = {p.name: p.read_bytes() for p in (*images, gif.gif)}
     write_artifact(
@@ -391,6 +392,7 @@ F4 by others) adds the F8 centre's distance to each F4 centre as well.
 
 ![IA-MAPPO episode]({gif})
 
-Episode {env_index} of 16 seeded episodes (seed {gif_seed}), the one whose swarm stays re-united
-longest after its first split; its swarm {shown}.
+Episode {env_index} of 16 seeded episodes (seed {gif_seed}): of those whose swarm splits and is
+re-united afterwards, the one well-formed (every group within φ_f of its template, R_f = 0) on
+the most steps. Its swarm {shown} and is well-formed on {formed:.0%} of its steps.
 """
