@@ -20,7 +20,7 @@ from iamappo.evaluation.evaluate import evaluate_methods, read_metrics, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
 from iamappo.evaluation.shipped import export_policies
-from iamappo.pipeline.presets import PRESETS, STAGES
+from iamappo.pipeline.presets import PRESETS, STAGES, alone, stage_threads, upstream_of
 from iamappo.pipeline.reproduce import MARKER, Pipeline
 from iamappo.stages import finetune, teacher
 
@@ -196,9 +196,19 @@ def test_a_stage_interrupted_under_another_configuration_starts_again(
 
 
 def test_the_eta_side_by_side_is_the_longest_chain_of_stages() -> None:
-    # smoke: teacher 2 s, distill 2, imitate 1 then finetune_il 2, evaluate 2, report 8
+    # smoke: teacher 2 s, distill 2, imitate 1 then finetune_il 2, evaluate 2, report 8; the
+    # stages that share the CPUs (teacher, imitate, finetune_il) are 1.2x slower on one core
     assert SMOKE.eta_minutes() == pytest.approx(21 / 60)
-    assert SMOKE.eta_minutes(jobs=2) == pytest.approx(17 * 1.2 / 60)
+    assert SMOKE.eta_minutes(jobs=2) == pytest.approx(((2 + 1 + 2) * 1.2 + 2 + 2 + 8) / 60)
+
+
+def test_a_stage_nothing_can_run_beside_takes_every_cpu() -> None:
+    assert upstream_of("finetune_il") == {"teacher8", "teacher4", "distill", "imitate"}
+    assert upstream_of("teacher8") == set()
+    assert {name for name in STAGES if alone(name)} == {"distill", "evaluate", "report"}
+    assert [stage_threads(name, 2, 2) for name in STAGES] == [1, 1, 2, 1, 1, 1, 2, 2]
+    assert stage_threads("teacher8", 16, 3) == 5 and stage_threads("evaluate", 16, 3) == 16
+    assert stage_threads("imitate", 1, 2) == 1
 
 
 def test_seeds_reach_every_stage() -> None:

@@ -111,13 +111,14 @@ class Preset:
     def eta_minutes(self, jobs: int = 1) -> float:
         """The preset's rough wall time in minutes on 2 CPU cores, its stages one after the
         other (``jobs=1``) or side by side: then the longest chain of :data:`UPSTREAM`, each
-        stage :data:`ONE_THREAD` times slower on its one core."""
+        stage that shares the CPUs :data:`ONE_THREAD` times slower on its one core (a stage
+        that runs :func:`alone` has both)."""
         if jobs == 1:
             return math.fsum(self.seconds.values()) / 60
         done: dict[str, float] = {}
         for name in STAGES:  # in order: every stage's upstream comes before it
             start = max((done[u] for u in UPSTREAM[name]), default=0.0)
-            done[name] = start + self.seconds[name] * ONE_THREAD
+            done[name] = start + self.seconds[name] * (1.0 if alone(name) else ONE_THREAD)
         return max(done.values()) / 60
 
 
@@ -173,6 +174,30 @@ UPSTREAM: dict[str, tuple[str, ...]] = {
     "report": ("evaluate",),
 }
 """The stage directories each stage reads: what must be finished before it starts."""
+
+
+def upstream_of(name: str) -> set[str]:
+    """Every stage that must finish before stage ``name`` starts: :data:`UPSTREAM`, closed."""
+    found: set[str] = set()
+    for up in UPSTREAM[name]:
+        found |= {up} | upstream_of(up)
+    return found
+
+
+def alone(name: str) -> bool:
+    """Whether stage ``name`` is ordered against every other stage (each is upstream or
+    downstream of it), so that side by side nothing can ever run beside it: distill, evaluate
+    and report. Such a stage takes every CPU; the others share them."""
+    before = upstream_of(name)
+    return all(s in before or name in upstream_of(s) for s in STAGES if s != name)
+
+
+def stage_threads(name: str, cpus: int, jobs: int) -> int:
+    """Torch threads of stage ``name`` when up to ``jobs`` stages run side by side on ``cpus``
+    CPUs: all of them if it runs :func:`alone`, else ``cpus // jobs`` (at least one). It
+    depends on the stage, not on timing, so a run's stages use the same threads every time."""
+    return cpus if alone(name) else max(1, cpus // jobs)
+
 
 _SMOKE_TEACHER = MAPPOConfig(
     total_env_steps=2_000, num_envs=16, rollout_steps=10, update_epochs=2, hidden_sizes=(16, 16)

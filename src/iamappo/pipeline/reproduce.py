@@ -44,7 +44,7 @@ from iamappo.env.config import task_overrides
 from iamappo.evaluation.evaluate import evaluate_methods, evaluation_config, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
-from iamappo.pipeline.presets import STAGES, UPSTREAM, Preset, preset
+from iamappo.pipeline.presets import STAGES, UPSTREAM, Preset, preset, stage_threads
 from iamappo.stages import distill, finetune, imitate, teacher
 
 log = logging.getLogger(__name__)
@@ -221,10 +221,11 @@ class Pipeline:
 
     def _run_side_by_side(self, bar: tqdm) -> None:
         """Every stage in its own process, up to ``jobs`` at once, each started as soon as its
-        upstream stages have finished, each with ``cpu_count // jobs`` torch threads (at least
-        one). The first failure stops the others and is raised here."""
+        upstream stages have finished, with ``cpus // jobs`` torch threads (at least one), or
+        every CPU where nothing can run beside it (:func:`~iamappo.pipeline.presets.
+        stage_threads`). The first failure stops the others and is raised here."""
         context = multiprocessing.get_context("spawn")
-        threads = max(1, len(os.sched_getaffinity(0)) // self.jobs)
+        cpus = len(os.sched_getaffinity(0))
         results = context.Queue()
         todo, finished = list(STAGES), set()
         running: dict[str, multiprocessing.process.BaseProcess] = {}
@@ -234,6 +235,7 @@ class Pipeline:
                 for name in [s for s in todo if finished.issuperset(UPSTREAM[s])]:
                     if len(running) == self.jobs:
                         break
+                    threads = stage_threads(name, cpus, self.jobs)
                     args = (str(self.root), self.preset, name, self.device, threads, results)
                     running[name] = context.Process(target=_stage_process, args=args)
                     running[name].start()
