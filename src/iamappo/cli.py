@@ -410,15 +410,16 @@ def _render(args: argparse.Namespace) -> None:
     if args.env != "split":
         why = f"as asked with --env; its swarm {swarm}"
     elif shown.reunited:
-        why = f"chosen because its swarm {swarm}, well-formed on the most steps of those that do"
+        why = f"chosen because its swarm {swarm} and, of those that do, is well-formed longest"
     elif shown.split:
         why = f"chosen because its swarm splits (none of the {RENDER_EPISODES} re-unites)"
     else:
         why = f"none of the {RENDER_EPISODES} swarms splits"
     print(
         f"wrote {shown.gif}: {shown.method}-MAPPO, episode {shown.env_index} of "
-        f"{RENDER_EPISODES} seeded episodes (seed {args.seed}), {why}; well-formed (R_f = 0) "
-        f"on {shown.formed:.0%} of its steps; pass --env N to draw another"
+        f"{RENDER_EPISODES} seeded episodes (seed {args.seed}), {why}; every group is within "
+        f"phi_f of its template (R_f = 0) on {shown.formed:.0%} of its steps; pass --env N to "
+        "draw another"
     )
 
 

@@ -40,10 +40,10 @@ def pick_episode(
     united = (pattern == full).all(-1)  # [T, B]
     split = ~united
     first_split = torch.where(split.any(0), split.float().argmax(0), pattern.shape[0])
-    steps = torch.arange(pattern.shape[0]).unsqueeze(-1)
+    steps = torch.arange(pattern.shape[0], device=pattern.device).unsqueeze(-1)
     reunited = (united & (steps > first_split)).sum(0)  # [B]
     if bool((reunited > 0).any()):
-        shown = torch.zeros_like(reunited) if formed is None else formed.sum(0)
+        shown = torch.zeros_like(reunited) if formed is None else formed.to(pattern.device).sum(0)
         score = torch.where(reunited > 0, shown * (pattern.shape[0] + 1) + reunited, -1)
         return int(score.argmax()), True
     return (int(split.any(0).float().argmax()) if bool(split.any()) else 0), False

@@ -40,8 +40,9 @@ def render_method(
     """Run ``num_envs`` seeded episodes of method ``name`` and save one of them as a GIF.
 
     ``pick="split"`` draws, among the envs whose swarm splits and is re-united afterwards, the
-    one well-formed (R_f = 0) on the most steps (:func:`~iamappo.evaluation.demo.pick_episode`);
-    an int draws that env. Every ``frame_every``-th state from the initial one is a frame
+    one well-formed (R_f = 0) on the most steps, ties broken by the most re-united steps; else
+    the first env that splits; else env 0 (:func:`~iamappo.evaluation.demo.pick_episode`). An
+    int draws that env. Every ``frame_every``-th state from the initial one is a frame
     (``T // frame_every + 1`` frames), played at 20 / ``frame_every`` frames per second, so
     20 env steps per second of GIF: 20 times real time under task v2's 1 s step, twice real
     time under ``mpe-0.1s``. The env configuration is the student's.

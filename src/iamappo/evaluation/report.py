@@ -313,7 +313,15 @@ def write_report(
         curves.append(f"![{name}]({png.name})")
     seed = config["gif_seed"]
     gif = render_method(Artifacts.in_run(root), "IA", out / "episode_IA.gif", seed, device=device)
-    shown = "splits and re-unites" if gif.reunited else "splits" if gif.split else "stays united"
+    if gif.reunited:
+        shown = (
+            "of those whose swarm splits and is re-united afterwards, the one well-formed "
+            "(every group within φ_f of its template, R_f = 0) on the most steps"
+        )
+    elif gif.split:
+        shown = "none re-unites after a split; this is the first whose swarm splits"
+    else:
+        shown = "no swarm splits; this is the first"
     text = REPORT.format(
         preset=config["preset"],
         episodes=doc["episodes"],
@@ -392,7 +400,6 @@ F4 by others) adds the F8 centre's distance to each F4 centre as well.
 
 ![IA-MAPPO episode]({gif})
 
-Episode {env_index} of 16 seeded episodes (seed {gif_seed}): of those whose swarm splits and is
-re-united afterwards, the one well-formed (every group within φ_f of its template, R_f = 0) on
-the most steps. Its swarm {shown} and is well-formed on {formed:.0%} of its steps.
+Episode {env_index} of 16 seeded episodes (seed {gif_seed}): {shown}. It is well-formed on
+{formed:.0%} of its steps.
 """
