@@ -95,6 +95,7 @@ def test_a_second_run_reruns_nothing(smoke_run: Path, tmp_path: Path) -> None:
     assert again.ran == []
 
 
+@pytest.mark.slow  # about 60 s: eight spawned stage processes, each importing torch
 def test_stages_side_by_side_make_the_run_that_one_by_one_would(
     smoke_run: Path, tmp_path: Path
 ) -> None:
