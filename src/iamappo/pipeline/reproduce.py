@@ -119,7 +119,6 @@ class Pipeline:
         clear(out)
 
     @staticmethod
-    @staticmethod
     def _stale(
         out: Path, config: Mapping[str, Any] | ConfigBase, ids: dict[str, Any]
     ) -> str | None:
