@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from iamappo.env.config import FMAConfig
-from iamappo.env.draw import render_frame, save_gif
+from iamappo.env.draw import FrameDrawer, save_gif
 from iamappo.env.fma import FMAEnv
 from iamappo.hierarchy import comm
 from iamappo.hierarchy.rollout import Episode, heuristic_policy, rollout, summarise
@@ -69,8 +69,9 @@ def run_demo(
     index, both = pick_episode(
         episode.pattern, max(config.formations), episode.reward_of("R_f") == 0
     )
+    draw = FrameDrawer(config, env.tables)
     frames = [
-        render_frame(config, env.tables, state, neighbours, index)
+        draw(state, neighbours, index)
         for state, neighbours in list(zip(episode.states, episode.neighbours, strict=True))[
             ::frame_every
         ]

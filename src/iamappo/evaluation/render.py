@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 
 from iamappo.env.config import FMAConfig
-from iamappo.env.draw import render_frame, save_gif
+from iamappo.env.draw import FrameDrawer, save_gif
 from iamappo.env.fma import FMAEnv
 from iamappo.evaluation.demo import pick_episode
 from iamappo.evaluation.methods import Artifacts, build, method
@@ -64,13 +64,14 @@ def render_method(
     united = (pattern[:, index] == full).all(-1)  # [T]
     split = bool((~united).any())
     reunited = split and bool(united[int((~united).float().argmax()) :].any())
+    draw = FrameDrawer(config, env.tables)
     frames = []
     for state, neighbours in list(zip(episode.states, episode.neighbours, strict=True))[
         ::frame_every
     ]:
         held = "+".join(f"F{c}" for c in sorted({int(c) for c in state.pattern[index]})[::-1])
         title = f"{m.name}-MAPPO  env {index}  t={int(state.t[index])}  {held}"
-        frames.append(render_frame(config, env.tables, state, neighbours, index, title=title))
+        frames.append(draw(state, neighbours, index, title=title))
     gif = Path(out_gif)
     gif.parent.mkdir(parents=True, exist_ok=True)
     save_gif(frames, str(gif), fps=20 / frame_every)
