@@ -225,7 +225,7 @@ PRESETS: dict[str, Preset] = {
         ),
         imitate=ImitateConfig(episodes=128, epochs=20),
         finetune_mappo={"total_env_steps": 200_000},
-        episodes=600,
+        episodes=300,
         seconds=_seconds(195, 194, 45, 18, 70, 78, 50, 32),
     ),
     "smoke": _preset(
