@@ -377,3 +377,29 @@ def test_the_scripted_action_reaches_its_velocity_by_the_end_of_a_held_step() ->
         for _ in range(substeps):
             v = v * (1 - config.damping) + a * config.accel_gain / config.mass * config.dt
         torch.testing.assert_close(v, desired)
+
+
+def test_nested_teammate_order_puts_each_agents_F4_team_first_in_F8() -> None:
+    """Under ``nested`` the first three F8 slots are i's F4 team for every agent (by index
+    that holds only for agents 0-3: agent 4 sees agents 0, 1, 2, 3 first); the slots hold the
+    same teammates, and F4's slots do not change."""
+    teams = FMAConfig().teams[1]
+    envs = {o: FMAEnv(FMAConfig(teammate_order=o), num_envs=2, seed=5) for o in ("index", "nested")}
+    eight, four = torch.full((2, 8), 8), torch.full((2, 8), 4)
+    team = {
+        o: env.observe_team(eight)[0][..., OWN_DIM:].view(2, 8, 7, SLOT_DIM)
+        for o, env in envs.items()
+    }
+    pv = torch.cat([envs["nested"].state.p, envs["nested"].state.v], -1)  # [2, 8, SLOT_DIM]
+    for i in range(8):
+        own = next(t for t in teams if i in t)
+        first = team["nested"][:, i, :3]
+        expected = pv[:, [j for j in own if j != i]]
+        in_range = (first != 0).any(-1, keepdim=True)  # a slot beyond delta_com is zeroed
+        assert torch.equal(first, expected * in_range)
+        torch.testing.assert_close(team["nested"][:, i].sum(1), team["index"][:, i].sum(1))
+    assert not torch.equal(team["nested"][:, 4], team["index"][:, 4])
+    assert torch.equal(team["nested"][:, 0], team["index"][:, 0])
+    assert torch.equal(envs["nested"].observe_team(four)[0], envs["index"].observe_team(four)[0])
+    with pytest.raises(ConfigError, match="teammate_order"):
+        FMAConfig(teammate_order="random")

@@ -15,6 +15,9 @@ from iamappo.env.adversary import ADVERSARY_POLICIES
 
 Team = tuple[int, ...]
 
+TEAMMATE_ORDERS = ("index", "nested")
+"""The layouts of pi_s's teammate slots (:attr:`FMAConfig.teammate_order`)."""
+
 MAX_AGENTS = 4096
 """The largest swarm: pairwise terms are [B, N, N] tensors, so N = 4096 is 64 MB per env in
 float32, and a larger count in an override or a record is a typo (10**30 overflowed in
@@ -47,6 +50,11 @@ class FMAConfig(ConfigBase):
     """C, the formation sizes: formation c splits the swarm into N/c groups of c agents."""
     teams: tuple[tuple[Team, ...], ...] = dataclasses.field(default_factory=_default_teams)
     """Teammate matrix M^C: for each formation, a partition of the agent indices into groups."""
+    teammate_order: str = "index"
+    """Order of the teammate slots in pi_s's observation h'_i: ``index``, by agent index;
+    ``nested``, the teammates that share one of i's smaller groups first (the smallest first),
+    then by index, so that in F8 the first three slots are i's F4 team for every agent (see
+    docs/assumptions.md, "teammate slots"). Only the layout changes: the same teammates."""
     comm_range: float = 2.0
     """delta_com (m): j is a neighbour of i iff ||p_i - p_j|| < comm_range."""
     target_radius: float = 8.0
@@ -211,6 +219,11 @@ class FMAConfig(ConfigBase):
                 "teams",
                 f"entry {k} must partition agents 0..{self.num_agents - 1} into groups of {c}",
             )
+        need(
+            self.teammate_order in TEAMMATE_ORDERS,
+            "teammate_order",
+            f"must be one of {list(TEAMMATE_ORDERS)}",
+        )
         self._check_finite()
         for name in ("comm_range", "target_radius", "adversary_speed", "dt", "mass"):
             need(getattr(self, name) > 0, name, "must be > 0")

@@ -150,6 +150,18 @@ class Events:
         return torch.stack([getattr(self, name) for name in EVENTS], dim=-1)
 
 
+def _shared_group_sizes(config: FMAConfig) -> list[list[float]]:
+    """``[N][N]``: the size of the smallest group of any formation holding both i and j."""
+    n = config.num_agents
+    shared = [[math.inf] * n for _ in range(n)]
+    for groups in config.teams:
+        for team in groups:
+            for i in team:
+                for j in team:
+                    shared[i][j] = min(shared[i][j], len(team))
+    return shared
+
+
 class Tables:
     """Config-derived index tensors on one device (built once per env)."""
 
@@ -166,11 +178,14 @@ class Tables:
         team_weights = torch.zeros(config.num_formations, n, n)
         slot = torch.empty(config.num_formations, n, 2)
         members, templates, offset = [], [], 0
+        shared = _shared_group_sizes(config)
         for k, groups in enumerate(config.teams):
             template = regular_polygon(config.formations[k], config.template_radii[k])
             for g, team in enumerate(groups):
                 for rank, i in enumerate(team):
                     others = [j for j in team if j != i]
+                    if config.teammate_order == "nested":
+                        others.sort(key=lambda j, i=i: (shared[i][j], j))
                     teammates[k, i, : len(others)] = torch.tensor(others, dtype=torch.long)
                     group_id[k, i] = offset + g
                     team_weights[k, i, list(team)] = 1.0 / len(team)
