@@ -403,3 +403,35 @@ def test_nested_teammate_order_puts_each_agents_F4_team_first_in_F8() -> None:
     assert torch.equal(envs["nested"].observe_team(four)[0], envs["index"].observe_team(four)[0])
     with pytest.raises(ConfigError, match="teammate_order"):
         FMAConfig(teammate_order="random")
+
+
+def test_finer_is_each_agents_share_of_the_R_f_its_F4_team_would_have() -> None:
+    """``RewardTerms.finer`` (the split-readiness shaping of ``reward=R+split``): agents in F8
+    each get a quarter of their F4 team's R_f on the same positions; agents in F4 get 0."""
+    from iamappo.env.geometry import hausdorff, regular_polygon
+    from iamappo.mappo.trainer import REWARDS
+
+    config = FMAConfig()
+    env = FMAEnv(config, num_envs=2, seed=1)
+    square = regular_polygon(4, 0.7)
+    apart = torch.cat([square - torch.tensor([0.8, 0.0]), square + torch.tensor([0.8, 0.0])])
+    order = torch.tensor([[0, 1, 2, 3, 4, 5, 6, 7], [4, 1, 2, 3, 0, 5, 6, 7]])  # 0, 4 swapped
+    env.state.p = apart[order] + torch.tensor([[1.0, 0.0], [-1.0, 2.0]]).unsqueeze(1)
+    eight = torch.full((2, 8), 8)
+    result = env.step(torch.zeros(2, 8, 2), eight)
+    p = result.final_state.p
+    expected = torch.zeros(2, 8)
+    for team in config.teams[1]:
+        pos = p[:, list(team)]
+        error = hausdorff(pos - pos.mean(1, keepdim=True), square)
+        expected[:, list(team)] = (-config.k_f * (error - config.phi_f).clamp_min(0) / 4).unsqueeze(
+            -1
+        )
+    finer = result.reward.finer
+    torch.testing.assert_close(finer, expected)
+    assert float(finer[0].sum()) == 0.0 and float(finer[1].sum()) < -0.3  # each team a square
+    torch.testing.assert_close(
+        REWARDS["R+split"](result.reward), result.reward.paper_share() + finer
+    )
+    four = env.step(torch.zeros(2, 8, 2), torch.full((2, 8), 4))
+    assert torch.equal(four.reward.finer, torch.zeros(2, 8))

@@ -118,6 +118,7 @@ class RewardTerms:
     evasion: torch.Tensor  # [B] R_e
     alternative: torch.Tensor  # [B] R_at, eq. (vf)
     agent: torch.Tensor  # [B, N, len(TERMS)] each agent's share of the TERMS; sums to them
+    finer: torch.Tensor  # [B, N] each agent's share of the R_f its smaller groups would have
 
     def term(self, name: str) -> torch.Tensor:
         """The term ``name`` of :data:`TERMS` for the whole swarm, ``[B]``."""
@@ -427,7 +428,8 @@ def rewards_and_events(
     kidx = tables.pattern_index(state.pattern) if kidx is None else kidx
     present, centre, error, gid = group_geometry(tables, state.p, kidx)
     # eq. (rform), per existing group, summed
-    group_f = -config.k_f * present * (error - config.phi_f).clamp_min(0.0)  # [B, G]
+    every_f = -config.k_f * (error - config.phi_f).clamp_min(0.0)  # [B, G], chosen or not
+    group_f = every_f * present
     r_f = group_f.sum(-1)
     # target area: -k_a exp(alpha ||p_i||) outside r_T, each capped at phi_m
     radius = norm(state.p)
@@ -446,6 +448,12 @@ def rewards_and_events(
     agent_f = (group_f / choosers.clamp_min(1.0)).gather(1, gid)
     agent_e = -config.k_e * hit.to(radius.dtype)
     agent_at = (r_at / radius.shape[-1]).unsqueeze(-1).expand_as(radius)
+    # split readiness: R_f of i's groups in the formations smaller than the one it holds
+    finer = torch.zeros_like(radius)
+    held = tables.formations[kidx]  # [B, N]
+    for k, size in enumerate(config.formations):
+        own = every_f.index_select(1, tables.group_id[k])  # [B, N] i's group of formation k
+        finer = finer + own / size * (held > size)
     r_a, r_e = agent_a.sum(-1), -config.k_e * collisions
     rewards = RewardTerms(
         total=r_f + r_a + r_e,
@@ -454,6 +462,7 @@ def rewards_and_events(
         evasion=r_e,
         alternative=r_at,
         agent=torch.stack([agent_f, agent_a, agent_e, agent_at], dim=-1),  # TERMS order
+        finer=finer,
     )
     events = Events(
         collisions=collisions,

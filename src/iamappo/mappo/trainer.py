@@ -98,11 +98,19 @@ def term_reward(name: str) -> RewardFn:
     return reward
 
 
+def split_ready_reward(terms: RewardTerms) -> torch.Tensor:
+    """Each agent's share ``[B, N]`` of R(t) plus the R_f its smaller groups would have on the
+    same positions (:attr:`RewardTerms.finer`): in F8, of its F4 team."""
+    return terms.paper_share() + terms.finer
+
+
 REWARDS: dict[str, RewardFn] = {
     "R": total_reward,
+    "R+split": split_ready_reward,
     **{name: term_reward(name) for name in ("R_f", "R_a", "R_e")},
 }
-"""Rewards a run can optimise by name: the paper's R, or one of its terms alone (ablations)."""
+"""Rewards a run can optimise by name: the paper's R, R with split readiness (a teacher's
+shaping, docs/assumptions.md), or one of R's terms alone (ablations)."""
 
 
 @dataclasses.dataclass

@@ -43,7 +43,9 @@ class TeacherConfig(ConfigBase):
     formation: int = 8
     """Formation size c every agent holds (a size in ``env.formations``)."""
     reward: str = "R"
-    """What the teacher maximises: the paper's ``R``, or one term alone (``R_f``, ``R_a``,
+    """What the teacher maximises: the paper's ``R``; ``R+split``, R plus the R_f that each
+    agent's smaller group would have (an F8 teacher that keeps each F4 team together; needs
+    ``env.teammate_order="nested"`` to be learnable); or one term alone (``R_f``, ``R_a``,
     ``R_e``) to check that each part of the task is learnable by itself."""
     env: FMAConfig = dataclasses.field(default_factory=FMAConfig)
     """The environment the teacher is trained in."""
