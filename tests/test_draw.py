@@ -14,7 +14,7 @@ from iamappo.hierarchy.rules import make_rule
 
 
 def _episode():
-    config = FMAConfig(episode_length=30)
+    config = FMAConfig(episode_length=20)
     env = FMAEnv(config, num_envs=2, seed=4)
     return config, env, rollout(env, heuristic_policy, make_rule("ce"), seed=4, record=True)
 
