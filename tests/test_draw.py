@@ -54,3 +54,18 @@ def test_render_frame_draws_the_state_it_is_given() -> None:
     a = render_frame(config, env.tables, state, episode.neighbours[-1], 0)
     b = render_frame(config, env.tables, moved, episode.neighbours[-1], 0)
     assert not np.array_equal(a, b)
+
+
+def test_save_gif_keeps_a_colour_that_shows_in_one_frame_only(tmp_path: Path) -> None:
+    """A split drawn for a few steps must keep its groups' colours in the GIF."""
+    frames = [np.full((60, 80, 3), 238, dtype=np.uint8) for _ in range(40)]
+    for k, frame in enumerate(frames):  # a dot moves, so that no two frames are alike
+        frame[50:53, k : k + 3] = 0
+    frames[17][10:16, 10:16] = (0x2C, 0xA0, 0x2C)  # a drawn colour (GROUP_COLOURS[1])
+    frames[29][30:36, 40:46] = (0x12, 0x80, 0xF0)  # a colour of no artist
+    gif = tmp_path / "one.gif"
+    save_gif(frames, str(gif))
+    read = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(Image.open(gif))]
+    assert read[17][12, 12].tolist() == [0x2C, 0xA0, 0x2C]
+    assert np.abs(read[29][32, 42].astype(int) - [0x12, 0x80, 0xF0]).max() <= 8
+    assert read[5][12, 12].tolist() == [238, 238, 238]

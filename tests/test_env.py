@@ -391,11 +391,12 @@ def test_nested_teammate_order_puts_each_agents_F4_team_first_in_F8() -> None:
         for o, env in envs.items()
     }
     pv = torch.cat([envs["nested"].state.p, envs["nested"].state.v], -1)  # [2, 8, SLOT_DIM]
+    mask = envs["nested"].observe_team(eight)[1]
     for i in range(8):
         own = next(t for t in teams if i in t)
         first = team["nested"][:, i, :3]
         expected = pv[:, [j for j in own if j != i]]
-        in_range = (first != 0).any(-1, keepdim=True)  # a slot beyond delta_com is zeroed
+        in_range = mask[:, i, :3].unsqueeze(-1)  # a slot beyond delta_com is zeroed
         assert torch.equal(first, expected * in_range)
         torch.testing.assert_close(team["nested"][:, i].sum(1), team["index"][:, i].sum(1))
     assert not torch.equal(team["nested"][:, 4], team["index"][:, 4])
@@ -409,7 +410,6 @@ def test_finer_is_each_agents_share_of_the_R_f_its_F4_team_would_have() -> None:
     """``RewardTerms.finer`` (the split-readiness shaping of ``reward=R+split``): agents in F8
     each get a quarter of their F4 team's R_f on the same positions; agents in F4 get 0."""
     from iamappo.env.geometry import hausdorff, regular_polygon
-    from iamappo.mappo.trainer import REWARDS
 
     config = FMAConfig()
     env = FMAEnv(config, num_envs=2, seed=1)
@@ -430,8 +430,5 @@ def test_finer_is_each_agents_share_of_the_R_f_its_F4_team_would_have() -> None:
     finer = result.reward.finer
     torch.testing.assert_close(finer, expected)
     assert float(finer[0].sum()) == 0.0 and float(finer[1].sum()) < -0.3  # each team a square
-    torch.testing.assert_close(
-        REWARDS["R+split"](result.reward), result.reward.paper_share() + finer
-    )
     four = env.step(torch.zeros(2, 8, 2), torch.full((2, 8), 4))
     assert torch.equal(four.reward.finer, torch.zeros(2, 8))

@@ -205,6 +205,24 @@ def _rewards(config, p, p_e, pattern, near=None):
     return (r_f, r_a, r_e, r_at), (hits, out), shares
 
 
+def _finer(config, p, pattern) -> list[float]:
+    """Per agent: its 1/c share of the R_f of its group in every formation c smaller than the
+    one it holds (the split-readiness term ``rewards.finer``)."""
+    shares = []
+    for i in range(len(p)):
+        share = 0.0
+        for c in config.formations:
+            if c < pattern[i]:
+                members = sorted(_team(config, i, c))
+                cx = sum(p[j][0] for j in members) / c
+                cy = sum(p[j][1] for j in members) / c
+                shape = [(p[j][0] - cx, p[j][1] - cy) for j in members]
+                err = _hausdorff(shape, _template(config, c))
+                share += -config.k_f * max(err - config.phi_f, 0.0) / c
+        shares.append(share)
+    return shares
+
+
 def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> dict:
     """The spec's step, env by env; every entry is a nested list with the env axis first."""
     s = {f.name: getattr(state, f.name).tolist() for f in dataclasses.fields(state)}
@@ -253,6 +271,7 @@ def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> 
             put("rewards." + key, value)
         put("rewards.total", total)
         put("rewards.agent", shares)
+        put("rewards.finer", _finer(config, p, pattern[b]))
         for key, value in zip(
             ("collisions", "disconnections", "out_of_area", "switches"), events, strict=True
         ):

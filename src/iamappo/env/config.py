@@ -51,10 +51,12 @@ class FMAConfig(ConfigBase):
     teams: tuple[tuple[Team, ...], ...] = dataclasses.field(default_factory=_default_teams)
     """Teammate matrix M^C: for each formation, a partition of the agent indices into groups."""
     teammate_order: str = "index"
-    """Order of the teammate slots in pi_s's observation h'_i: ``index``, by agent index;
-    ``nested``, the teammates that share one of i's smaller groups first (the smallest first),
-    then by index, so that in F8 the first three slots are i's F4 team for every agent (see
-    docs/assumptions.md, "teammate slots"). Only the layout changes: the same teammates."""
+    """Order of the teammate slots in pi_s's observation h'_i: ``index``, the order of i's
+    team in ``teams`` (by agent index with the default teams); ``nested``, the teammates that
+    share i's smallest group first, then those of the next smallest, ..., each kept in team
+    order. With the default formations (8, 4) the first three F8 slots are then i's F4 team
+    for every agent (see docs/assumptions.md, "teammate slots"). Only the layout changes:
+    the slots hold the same teammates."""
     comm_range: float = 2.0
     """delta_com (m): j is a neighbour of i iff ||p_i - p_j|| < comm_range."""
     target_radius: float = 8.0

@@ -118,7 +118,8 @@ class RewardTerms:
     evasion: torch.Tensor  # [B] R_e
     alternative: torch.Tensor  # [B] R_at, eq. (vf)
     agent: torch.Tensor  # [B, N, len(TERMS)] each agent's share of the TERMS; sums to them
-    finer: torch.Tensor  # [B, N] each agent's share of the R_f its smaller groups would have
+    finer: torch.Tensor  # [B, N] sum over formations c smaller than i's: 1/c of the R_f of
+    #                      i's group of c on these positions (split readiness, reward R+split)
 
     def term(self, name: str) -> torch.Tensor:
         """The term ``name`` of :data:`TERMS` for the whole swarm, ``[B]``."""
@@ -179,14 +180,14 @@ class Tables:
         team_weights = torch.zeros(config.num_formations, n, n)
         slot = torch.empty(config.num_formations, n, 2)
         members, templates, offset = [], [], 0
-        shared = _shared_group_sizes(config)
+        shared = _shared_group_sizes(config) if config.teammate_order == "nested" else None
         for k, groups in enumerate(config.teams):
             template = regular_polygon(config.formations[k], config.template_radii[k])
             for g, team in enumerate(groups):
                 for rank, i in enumerate(team):
                     others = [j for j in team if j != i]
-                    if config.teammate_order == "nested":
-                        others.sort(key=lambda j, i=i: (shared[i][j], j))
+                    if shared is not None:  # stable: ties keep the team's order
+                        others.sort(key=lambda j, i=i: shared[i][j])
                     teammates[k, i, : len(others)] = torch.tensor(others, dtype=torch.long)
                     group_id[k, i] = offset + g
                     team_weights[k, i, list(team)] = 1.0 / len(team)
@@ -450,10 +451,9 @@ def rewards_and_events(
     agent_at = (r_at / radius.shape[-1]).unsqueeze(-1).expand_as(radius)
     # split readiness: R_f of i's groups in the formations smaller than the one it holds
     finer = torch.zeros_like(radius)
-    held = tables.formations[kidx]  # [B, N]
     for k, size in enumerate(config.formations):
         own = every_f.index_select(1, tables.group_id[k])  # [B, N] i's group of formation k
-        finer = finer + own / size * (held > size)
+        finer = finer + own / size * (state.pattern > size)
     r_a, r_e = agent_a.sum(-1), -config.k_e * collisions
     rewards = RewardTerms(
         total=r_f + r_a + r_e,

@@ -155,23 +155,26 @@ def _group(config: FMAConfig, gid: int) -> tuple[int, tuple[int, ...]]:
     raise IndexError(f"group id out of range: {gid}")
 
 
-PALETTE_SAMPLES = 8
-"""Frames a GIF's shared palette is built from, spread over the episode."""
+DRAWN_COLOURS = (*GROUP_COLOURS, "#d62728", "#000000", "#bbbbbb", "#999999", "#eeeeee", "#ffffff")
+"""The colours :class:`FrameDrawer` paints with: a GIF's palette holds each of them exactly."""
 
 
-def save_gif(frames: list[np.ndarray], path: str, fps: float = 10.0) -> None:
+def save_gif(
+    frames: list[np.ndarray], path: str, fps: float = 10.0, colours: tuple[str, ...] = DRAWN_COLOURS
+) -> None:
     """Write RGB frames ``[H, W, 3]`` as a looping GIF.
 
-    Every frame maps to one palette of 256 colours (median cut over :data:`PALETTE_SAMPLES`
-    frames spread over the episode), each colour to its nearest palette entry. A palette per
-    frame (PIL's default) took 0.14 s a frame, most of a report's GIF; PIL's own mapping onto a
-    given palette rounds the colours (the grey 227 became 224).
+    Every frame maps to one palette of 256 colours: ``colours`` (hex) exactly, then a median
+    cut of every frame (each third pixel of each third row) for the rest; each pixel takes its
+    nearest palette entry. A palette per frame (PIL's default) took 0.14 s a frame, most of a
+    report's GIF; PIL's own mapping onto a given palette rounds the colours (227 became 224).
     """
     from PIL import Image
 
-    picks = np.linspace(0, len(frames) - 1, min(PALETTE_SAMPLES, len(frames))).round()
-    sample = np.concatenate([frames[int(k)] for k in picks], axis=0)
-    palette = Image.fromarray(sample).quantize(colors=256).getpalette()[: 3 * 256]
+    exact = [int(c[k : k + 2], 16) for c in colours for k in (1, 3, 5)]
+    sample = np.concatenate([f[::3, ::3] for f in frames], axis=0)
+    rest = Image.fromarray(sample).quantize(colors=256 - len(colours)).getpalette()
+    palette = (exact + rest)[: 3 * 256]
     nearest = _NearestColour(np.asarray(palette, dtype=np.int32).reshape(-1, 3))
     images = []
     for frame in frames:

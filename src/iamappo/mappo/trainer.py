@@ -99,8 +99,9 @@ def term_reward(name: str) -> RewardFn:
 
 
 def split_ready_reward(terms: RewardTerms) -> torch.Tensor:
-    """Each agent's share ``[B, N]`` of R(t) plus the R_f its smaller groups would have on the
-    same positions (:attr:`RewardTerms.finer`): in F8, of its F4 team."""
+    """Each agent's share ``[B, N]`` of R(t) plus :attr:`RewardTerms.finer`, its 1/c share of
+    the R_f its group in each smaller formation c would have on the same positions (in F8: a
+    quarter of its F4 team's)."""
     return terms.paper_share() + terms.finer
 
 

@@ -43,10 +43,12 @@ class TeacherConfig(ConfigBase):
     formation: int = 8
     """Formation size c every agent holds (a size in ``env.formations``)."""
     reward: str = "R"
-    """What the teacher maximises: the paper's ``R``; ``R+split``, R plus the R_f that each
-    agent's smaller group would have (an F8 teacher that keeps each F4 team together; needs
-    ``env.teammate_order="nested"`` to be learnable); or one term alone (``R_f``, ``R_a``,
-    ``R_e``) to check that each part of the task is learnable by itself."""
+    """What the teacher maximises: the paper's ``R``; ``R+split``, R plus each agent's share
+    of the R_f its groups in the smaller formations would have on the same positions (an F8
+    teacher rewarded for keeping each F4 team together, best with
+    ``env.teammate_order="nested"``, under which every agent knows its F4 team; see
+    docs/assumptions.md, "teachers' reward"); or one term alone (``R_f``, ``R_a``, ``R_e``)
+    to check that each part of the task is learnable by itself."""
     env: FMAConfig = dataclasses.field(default_factory=FMAConfig)
     """The environment the teacher is trained in."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=MAPPOConfig)
@@ -109,7 +111,9 @@ def load(run_dir: str | Path, device: str = "cpu") -> tuple[GaussianActor, Artif
         "inputs": config.mappo.inputs,
     }
     spec = actor.spec()
-    if {k: spec[k] for k in expected} != expected or artifact.env != config.env.to_dict():
+    # a record written before a field existed lacks it: compare configs, not dicts
+    env = FMAConfig.from_dict(artifact.env or {})
+    if {k: spec[k] for k in expected} != expected or env != config.env:
         raise CheckpointError(
             f"{where} contradicts itself: its TeacherConfig implies the network {expected} and "
             f"its own env, the record has the network {spec}; train the stage again"
