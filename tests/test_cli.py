@@ -92,7 +92,10 @@ def test_top_level_help_lists_the_commands_and_ends_with_three_examples(capsys) 
         ("evaluate", ["(default: 600)", "(default: 12345)", "(default: cpu)", "RAN CE AT LF IL"]),
         ("evaluate-teacher", ["--run DIR", "(default: 600)", "(default: 12345)"]),
         ("reproduce", ["{smoke,quick,paper}", "(default: quick)", "(default: 0)"]),
-        ("teacher", ["--formation {8,4}", "{R,R+split,R_f,R_a,R_e}", "(default: R", "(default: cpu"]),
+        (
+            "teacher",
+            ["--formation {8,4}", "{R,R+split,R_f,R_a,R_e}", "(default: R", "(default: cpu"],
+        ),
         ("finetune", ["--rule {ce,il} --distill DIR", "(default: cpu"]),
         ("render", ["(default: split)", "(default: 0)"]),
         ("demo", ["(default: 16)", "(default: runs/demo)", "env.episode_length=100"]),
