@@ -158,6 +158,15 @@ def _observe(config, p, v, p_e, v_e, pattern):
     }
 
 
+def _group_penalty(config, p, members) -> tuple[tuple[float, float], float]:
+    """(centre, R_f) of the group ``members``: -k_f (Hausdorff error to F_c - phi_f)+."""
+    cx = sum(p[j][0] for j in members) / len(members)
+    cy = sum(p[j][1] for j in members) / len(members)
+    shape = [(p[j][0] - cx, p[j][1] - cy) for j in members]
+    err = _hausdorff(shape, _template(config, len(members)))
+    return (cx, cy), -config.k_f * max(err - config.phi_f, 0.0)
+
+
 def _rewards(config, p, p_e, pattern, near=None):
     """One env's (R_f, R_a, R_e, R_at), (collisions, out_of_area) and per-agent shares.
 
@@ -174,13 +183,8 @@ def _rewards(config, p, p_e, pattern, near=None):
     centres, group_f = [], {}
     r_f = 0.0
     for g in groups:
-        members = sorted(g)
-        cx = sum(p[j][0] for j in members) / len(members)
-        cy = sum(p[j][1] for j in members) / len(members)
-        centres.append((cx, cy))
-        shape = [(p[j][0] - cx, p[j][1] - cy) for j in members]
-        err = _hausdorff(shape, _template(config, len(members)))
-        group_f[g] = -config.k_f * max(err - config.phi_f, 0.0)
+        centre, group_f[g] = _group_penalty(config, p, sorted(g))
+        centres.append(centre)
         r_f += group_f[g]
     r_at = 0.0
     for a in range(len(centres)):
@@ -213,12 +217,7 @@ def _finer(config, p, pattern) -> list[float]:
         share = 0.0
         for c in config.formations:
             if c < pattern[i]:
-                members = sorted(_team(config, i, c))
-                cx = sum(p[j][0] for j in members) / c
-                cy = sum(p[j][1] for j in members) / c
-                shape = [(p[j][0] - cx, p[j][1] - cy) for j in members]
-                err = _hausdorff(shape, _template(config, c))
-                share += -config.k_f * max(err - config.phi_f, 0.0) / c
+                share += _group_penalty(config, p, sorted(_team(config, i, c)))[1] / c
         shares.append(share)
     return shares
 

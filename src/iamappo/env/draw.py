@@ -6,6 +6,7 @@ import numpy as np
 import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
+from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
@@ -67,13 +68,13 @@ class FrameDrawer:
         for g in np.unique(gid):
             k, team = _group(self.config, int(g))
             centre = p[list(team)].mean(0)
-            colour = GROUP_COLOURS[int(g) % len(GROUP_COLOURS)]
+            colour = _colour(g)
             if len(team) > 2:
                 corners = self.tables.templates[k].cpu().numpy() + centre
                 templates.append((np.concatenate([corners, corners[:1]]), colour))
             centres.append(centre)
             colours.append(colour)
-        agents = [GROUP_COLOURS[int(g) % len(GROUP_COLOURS)] for g in gid]
+        agents = [_colour(g) for g in gid]
         for panel in self._panels:
             panel.update(p, p_e, agents, links, templates, np.array(centres), colours)
         t = int(state.t[env_index])
@@ -146,6 +147,11 @@ def render_frame(
     return FrameDrawer(config, tables, size_px)(state, neighbours, env_index, title)
 
 
+def _colour(gid: int) -> str:
+    """The colour of global group id ``gid``."""
+    return GROUP_COLOURS[int(gid) % len(GROUP_COLOURS)]
+
+
 def _group(config: FMAConfig, gid: int) -> tuple[int, tuple[int, ...]]:
     """(formation index, members) of global group id ``gid``."""
     for k, groups in enumerate(config.teams):
@@ -164,14 +170,15 @@ def save_gif(
 ) -> None:
     """Write RGB frames ``[H, W, 3]`` as a looping GIF.
 
-    Every frame maps to one palette of 256 colours: ``colours`` (hex) exactly, then a median
-    cut of every frame (each third pixel of each third row) for the rest; each pixel takes its
-    nearest palette entry. A palette per frame (PIL's default) took 0.14 s a frame, most of a
-    report's GIF; PIL's own mapping onto a given palette rounds the colours (227 became 224).
+    Every frame maps to one palette of 256 colours: ``colours`` (matplotlib colours) exactly,
+    then a median cut of every frame (each third pixel of each third row) for the rest; each
+    pixel takes its nearest palette entry. A palette per frame (PIL's default) took 0.14 s a
+    frame, most of a report's GIF; PIL's own mapping onto a given palette rounds the colours
+    (227 became 224).
     """
     from PIL import Image
 
-    exact = [int(c[k : k + 2], 16) for c in colours for k in (1, 3, 5)]
+    exact = [round(255 * x) for c in colours for x in to_rgb(c)]
     sample = np.concatenate([f[::3, ::3] for f in frames], axis=0)
     rest = Image.fromarray(sample).quantize(colors=256 - len(colours)).getpalette()
     palette = (exact + rest)[: 3 * 256]
