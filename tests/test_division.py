@@ -14,6 +14,7 @@ from iamappo.hierarchy.rollout import heuristic_policy, rollout
 from iamappo.hierarchy.rules import (
     DivisionPolicy,
     FunctionRule,
+    HysteresisRule,
     LeaderFollowerRule,
     LearnedRule,
     LocalRule,
@@ -105,6 +106,41 @@ def test_central_rule_uses_each_agents_current_group_centre() -> None:
     p = torch.cat([square + torch.tensor([2.0, 0.0]), square + torch.tensor([-3.5, 0.0])])
     place(env, p[None], torch.zeros(1, 2), torch.full((1, 8), 4))
     assert make_rule("ce")(env).tolist() == [[4, 4, 4, 4, 8, 8, 8, 8]]
+
+
+def two_squares(env: FMAEnv, left: float, right: float) -> None:
+    """Two F4 squares centred at (left, 0) and (right, 0), the pursuer at the origin."""
+    square = regular_polygon(4, 0.7)
+    p = torch.cat([square + torch.tensor([left, 0.0]), square + torch.tensor([right, 0.0])])
+    place(env, p[None], torch.zeros(1, 2), torch.full((1, 8), 4))
+
+
+def test_hysteresis_rule_judges_a_reunion_on_the_group_it_would_make() -> None:
+    env = FMAEnv(num_envs=1)
+    # groups 2 m and 3.5 m from the pursuer on opposite sides: the swarm's centre is 0.75 m
+    # from it, so the far group's re-union would split again; the paper's rule takes it
+    two_squares(env, 2.0, -3.5)
+    assert central_rule(env).tolist() == [[4, 4, 4, 4, 8, 8, 8, 8]]
+    assert HysteresisRule()(env).tolist() == [[4] * 8]
+    # both groups clear, the swarm's centre 3.5 m away: re-unite unless the margin asks 3.8 m
+    two_squares(env, 3.0, 4.0)
+    assert central_rule(env).tolist() == [[8] * 8]
+    assert HysteresisRule(margin=0.5)(env).tolist() == [[8] * 8]
+    assert HysteresisRule(margin=1.0)(env).tolist() == [[4] * 8]
+
+
+def test_hysteresis_rule_splits_as_the_paper_and_costs_what_it_costs() -> None:
+    env = FMAEnv(num_envs=3)
+    octagon = regular_polygon(8, 1.0)
+    p_e = torch.tensor([[3.0, 0.0], [0.0, 2.8], [2.0, 0.0]])
+    place(env, octagon.expand(3, 8, 2), p_e, torch.full((3, 8), 8))
+    rule = HysteresisRule(margin=1.0)
+    assert torch.equal(rule(env), central_rule(env))  # staying in F8 or splitting: the paper's
+    assert torch.equal(rule.cost(env).up, central_rule.cost(env).up)
+    assert torch.equal(rule.cost(env).down, central_rule.cost(env).down)
+    for bad in (-0.1, True, "1"):
+        with pytest.raises(ValueError, match="margin"):
+            HysteresisRule(margin=bad)
 
 
 def test_random_and_fixed_rules() -> None:

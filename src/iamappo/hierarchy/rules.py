@@ -111,6 +111,39 @@ central_rule = CentralRule()
 """pi_f*: the central rule on the true state."""
 
 
+class HysteresisRule(DivisionRule):
+    """A labelled variant of pi_f* that does not chatter (not the paper's rule).
+
+    The paper's rule measures beta_i from agent i's current group, so right after a split the
+    F4 group farther from the pursuer is often past the threshold, picks F8, rejoins a swarm
+    whose centre is near the pursuer, and splits again. Here a move to a coarser formation c
+    is judged on the group it would make: agent i takes c only if the centre of its group
+    under c (every agent in c) is at least ``delta_min^c + margin`` from the pursuer, and
+    otherwise keeps its current pattern. A move to a finer formation is the paper's. The
+    central controller knows every position: the cost is pi_f*'s.
+    """
+
+    def __init__(self, margin: float = 0.0, sizes: comm.MessageSizes = PAPER_SIZES) -> None:
+        if not isinstance(margin, (int, float)) or isinstance(margin, bool) or margin < 0:
+            raise ValueError(f"margin={margin!r}: must be a distance >= 0 (m)")
+        super().__init__(sizes)
+        self.margin = float(margin)
+
+    def __call__(self, env: FMAEnv) -> torch.Tensor:
+        tables, state = env.tables, env.state
+        chosen = pattern_from_confidence(tables, central_confidence(tables, state))
+        coarser = chosen > state.pattern
+        k = tables.pattern_index(chosen)
+        beta = torch.linalg.vector_norm(
+            tables.group_centre(state.p, chosen) - state.p_e.unsqueeze(-2), dim=-1
+        )
+        clear = beta >= tables.interval_lo[k] + self.margin
+        return torch.where(coarser & ~clear, state.pattern, chosen)
+
+    def cost(self, env: FMAEnv) -> comm.Bits:
+        return _per_env(env, comm.centralized(env.config.num_agents, self.sizes))
+
+
 # ---- the leader-follower rule pi_f*' ----
 class LeaderFollowerRule(DivisionRule):
     """pi_f*' (LF-MAPPO): agent ``leader`` runs the central rule and instructs its followers.
