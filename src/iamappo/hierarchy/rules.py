@@ -111,7 +111,7 @@ central_rule = CentralRule()
 """pi_f*: the central rule on the true state."""
 
 
-class HysteresisRule(DivisionRule):
+class HysteresisRule(CentralRule):
     """A labelled variant of pi_f* that does not chatter (not the paper's rule).
 
     The paper's rule measures beta_i from agent i's current group, so right after a split the
@@ -120,7 +120,7 @@ class HysteresisRule(DivisionRule):
     is judged on the group it would make: agent i takes c only if the centre of its group
     under c (every agent in c) is at least ``delta_min^c + margin`` from the pursuer, and
     otherwise keeps its current pattern. A move to a finer formation is the paper's. The
-    central controller knows every position: the cost is pi_f*'s.
+    central controller knows every position: the cost is pi_f*'s (inherited).
     """
 
     def __init__(self, margin: float = 0.0, sizes: comm.MessageSizes = PAPER_SIZES) -> None:
@@ -131,7 +131,7 @@ class HysteresisRule(DivisionRule):
 
     def __call__(self, env: FMAEnv) -> torch.Tensor:
         tables, state = env.tables, env.state
-        chosen = pattern_from_confidence(tables, central_confidence(tables, state))
+        chosen = super().__call__(env)
         coarser = chosen > state.pattern
         k = tables.pattern_index(chosen)
         beta = torch.linalg.vector_norm(
@@ -139,9 +139,6 @@ class HysteresisRule(DivisionRule):
         )
         clear = beta >= tables.interval_lo[k] + self.margin
         return torch.where(coarser & ~clear, state.pattern, chosen)
-
-    def cost(self, env: FMAEnv) -> comm.Bits:
-        return _per_env(env, comm.centralized(env.config.num_agents, self.sizes))
 
 
 # ---- the leader-follower rule pi_f*' ----
