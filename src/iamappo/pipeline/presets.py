@@ -136,7 +136,7 @@ def _preset(
     tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
     return Preset(
         name=name,
-        teacher8=TeacherConfig(formation=8, env=env, mappo=teacher8),
+        teacher8=TeacherConfig(formation=8, env=env, mappo=teacher8, reward="R+split"),
         teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4),
         distill=distill,
         imitate=imitate,
@@ -203,13 +203,17 @@ _SMOKE_TEACHER = MAPPOConfig(
     total_env_steps=2_000, num_envs=16, rollout_steps=10, update_epochs=2, hidden_sizes=(16, 16)
 )
 
+_TASK = FMAConfig(teammate_order="nested")
+"""The presets' task: task ``v2`` with pi_s's teammate slots listing each agent's F4 team first
+(docs/assumptions.md, "teammate slots of h'_i")."""
+
 PRESETS: dict[str, Preset] = {
     "paper": _preset(
         "paper",
-        env=FMAConfig(),
+        env=_TASK,
         teacher8=MAPPOConfig(total_env_steps=1_000_000, inputs="relative"),
         teacher4=MAPPOConfig(total_env_steps=1_000_000),
-        distill=DistillConfig(inputs="relative"),
+        distill=DistillConfig(inputs="relative", dagger_rounds=2, dagger_episodes=64),
         imitate=ImitateConfig(),
         finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
@@ -217,11 +221,16 @@ PRESETS: dict[str, Preset] = {
     ),
     "quick": _preset(
         "quick",
-        env=FMAConfig(),
+        env=_TASK,
         teacher8=MAPPOConfig(total_env_steps=500_000, inputs="relative"),
         teacher4=MAPPOConfig(total_env_steps=500_000),
         distill=DistillConfig(
-            episodes_per_teacher=96, capacity=153_600, epochs=30, inputs="relative"
+            episodes_per_teacher=96,
+            capacity=153_600,
+            epochs=30,
+            dagger_rounds=1,
+            dagger_episodes=32,
+            inputs="relative",
         ),
         imitate=ImitateConfig(episodes=128, epochs=20),
         finetune_mappo={"total_env_steps": 200_000},
@@ -230,7 +239,7 @@ PRESETS: dict[str, Preset] = {
     ),
     "smoke": _preset(
         "smoke",
-        env=FMAConfig(episode_length=20),
+        env=_TASK.replace(episode_length=20),
         teacher8=_SMOKE_TEACHER,
         teacher4=_SMOKE_TEACHER,
         distill=DistillConfig(
@@ -239,6 +248,8 @@ PRESETS: dict[str, Preset] = {
             num_envs=4,
             capacity=640,
             epochs=2,
+            dagger_rounds=1,
+            dagger_episodes=2,
             batch_size=256,
         ),
         imitate=ImitateConfig(
