@@ -99,6 +99,9 @@ def test_rewards_are_named_shares_of_the_terms() -> None:
     for k, name in enumerate(TERMS[:3]):
         assert torch.equal(REWARDS[name](terms), terms.agent[..., k]), name
     assert EPISODE_COLUMNS[1:5] == tuple(f"episode/{name}" for name in TERMS)
+    split = env.step(torch.zeros(3, 8, 2), torch.full((3, 8), 4)).reward  # two F4 groups apart
+    assert bool((split.alternative < 0).all())
+    torch.testing.assert_close(REWARDS["R+R_at"](split).sum(-1), split.total + split.alternative)
 
 
 def test_any_callable_can_pick_the_patterns(tmp_path: Path) -> None:
