@@ -222,14 +222,14 @@ PRESETS: dict[str, Preset] = {
     "quick": _preset(
         "quick",
         env=_TASK,
-        teacher8=MAPPOConfig(total_env_steps=500_000, inputs="relative"),
-        teacher4=MAPPOConfig(total_env_steps=500_000),
+        teacher8=MAPPOConfig(total_env_steps=450_000, inputs="relative"),
+        teacher4=MAPPOConfig(total_env_steps=450_000),
         distill=DistillConfig(
             episodes_per_teacher=96,
-            capacity=153_600,
+            capacity=115_200,
             epochs=30,
             dagger_rounds=1,
-            dagger_episodes=32,
+            dagger_episodes=16,
             inputs="relative",
         ),
         imitate=ImitateConfig(episodes=128, epochs=20),
