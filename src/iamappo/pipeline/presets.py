@@ -217,7 +217,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(),
         finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
-        seconds=_seconds(385, 380, 240, 60, 600, 600, 50, 30),
+        seconds=_seconds(385, 380, 440, 60, 600, 600, 50, 30),
     ),
     "quick": _preset(
         "quick",
@@ -235,7 +235,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(episodes=128, epochs=20),
         finetune_mappo={"total_env_steps": 200_000},
         episodes=300,
-        seconds=_seconds(195, 194, 45, 18, 70, 78, 50, 32),
+        seconds=_seconds(171, 143, 64, 22, 74, 80, 31, 18),
     ),
     "smoke": _preset(
         "smoke",
