@@ -11,16 +11,12 @@ README's GIF is meant to show, needs the first.
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-
 import torch
+from policies_args import policies_of, policies_parser
 
-from iamappo.env import FMAConfig, FMAEnv
-from iamappo.evaluation.methods import METHODS, Artifacts, build
-from iamappo.evaluation.shipped import pretrained_artifacts
+from iamappo.env import FMAEnv
+from iamappo.evaluation.methods import METHODS, build
 from iamappo.hierarchy.rollout import Episode, rollout
-from iamappo.stages import distill
 
 
 def reunions(episode: Episode, largest: int) -> dict[str, float]:
@@ -38,18 +34,10 @@ def reunions(episode: Episode, largest: int) -> dict[str, float]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    where = parser.add_mutually_exclusive_group(required=True)
-    where.add_argument("--run", type=Path, help="a reproduce run directory")
-    where.add_argument("--pretrained", action="store_true", help="the shipped policies")
+    parser = policies_parser(__doc__.splitlines()[0], episodes=200, seed=777)
     parser.add_argument("--methods", nargs="+", default=list(METHODS))
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=777)
-    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    artifacts = pretrained_artifacts() if args.pretrained else Artifacts.in_run(args.run)
-    config = FMAConfig.from_dict(distill.load(artifacts.distill)[1].env)
+    artifacts, config = policies_of(args)
     largest = max(config.formations)
     print(f"{args.episodes} episodes, seed {args.seed}\n")
     print("| method | episodes re-formed after a split | steps re-formed | steps united |")

@@ -11,19 +11,16 @@ of the shipped policies, and the scripted controller, on the same seeded episode
 
 from __future__ import annotations
 
-import argparse
 import itertools
-from pathlib import Path
 
 import torch
+from policies_args import policies_of, policies_parser
 
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.env.geometry import hausdorff
-from iamappo.evaluation.methods import Artifacts, build
-from iamappo.evaluation.shipped import pretrained_artifacts
+from iamappo.evaluation.methods import build
 from iamappo.hierarchy.rollout import Policy, heuristic_policy, rollout
 from iamappo.hierarchy.rules import central_rule
-from iamappo.stages import distill
 
 
 def f4_penalty(
@@ -63,17 +60,9 @@ def measure(config: FMAConfig, policy: Policy, episodes: int, seed: int) -> dict
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    where = parser.add_mutually_exclusive_group(required=True)
-    where.add_argument("--run", type=Path, help="a reproduce run directory")
-    where.add_argument("--pretrained", action="store_true", help="the shipped policies")
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=777)
-    parser.add_argument("--threads", type=int, default=1)
+    parser = policies_parser(__doc__.splitlines()[0], episodes=100, seed=777)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    artifacts = pretrained_artifacts() if args.pretrained else Artifacts.in_run(args.run)
-    config = FMAConfig.from_dict(distill.load(artifacts.distill)[1].env)
+    artifacts, config = policies_of(args)
     if config.formations != (8, 4):
         parser.error(f"formations {config.formations}: this measure is for F8 and two F4")
     rows = {"AT-MAPPO (pi_s fine-tuned under CE)": build("AT", artifacts)[1]}
