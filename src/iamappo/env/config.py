@@ -56,7 +56,8 @@ class FMAConfig(ConfigBase):
     share i's smallest group first, then those of the next smallest, ..., each kept in team
     order. With the default formations (8, 4) the first three F8 slots are then i's F4 team
     for every agent (see docs/assumptions.md, "teammate slots"). Only the layout changes:
-    the slots hold the same teammates."""
+    the slots hold the same teammates. The presets use ``nested``; ``index`` stays the default
+    so that a record written before this field existed loads as what it was."""
     comm_range: float = 2.0
     """delta_com (m): j is a neighbour of i iff ||p_i - p_j|| < comm_range."""
     target_radius: float = 8.0

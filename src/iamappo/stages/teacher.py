@@ -47,8 +47,10 @@ class TeacherConfig(ConfigBase):
     of the R_f its groups in the smaller formations would have on the same positions (an F8
     teacher rewarded for keeping each F4 team together, best with
     ``env.teammate_order="nested"``, under which every agent knows its F4 team; see
-    docs/assumptions.md, "teachers' reward"); or one term alone (``R_f``, ``R_a``, ``R_e``)
-    to check that each part of the task is learnable by itself."""
+    docs/assumptions.md, "teachers' reward"; the presets' F8 teacher); ``R+R_at``, R plus the
+    pull of the groups' centres together (measured for the F4 teacher, not used); or one term
+    alone (``R_f``, ``R_a``, ``R_e``) to check that each part of the task is learnable by
+    itself."""
     env: FMAConfig = dataclasses.field(default_factory=FMAConfig)
     """The environment the teacher is trained in."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=MAPPOConfig)
