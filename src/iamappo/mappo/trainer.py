@@ -105,16 +105,20 @@ def split_ready_reward(terms: RewardTerms) -> torch.Tensor:
     return terms.paper_share() + terms.finer
 
 
-def attracted_reward(terms: RewardTerms) -> torch.Tensor:
-    """Each agent's share ``[B, N]`` of R(t) + R_at (eq. vf): for a teacher of a split
-    formation, the pull of its groups' centres together that alternative training adds."""
-    return terms.paper_share() + terms.share("R_at")
+def attracted_reward(w_at: float = 1.0) -> RewardFn:
+    """Each agent's share ``[B, N]`` of R(t) + w_at R_at (eq. vf): the pull of the groups'
+    centres together, alternative training's reward (and a teacher's shaping at w_at = 1)."""
+
+    def reward(terms: RewardTerms) -> torch.Tensor:
+        return total_reward(terms) + w_at * terms.share("R_at")
+
+    return reward
 
 
 REWARDS: dict[str, RewardFn] = {
     "R": total_reward,
     "R+split": split_ready_reward,
-    "R+R_at": attracted_reward,
+    "R+R_at": attracted_reward(),
     **{name: term_reward(name) for name in ("R_f", "R_a", "R_e")},
 }
 """Rewards a run can optimise by name: the paper's R, R with split readiness or with R_at (a

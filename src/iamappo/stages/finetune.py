@@ -23,8 +23,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from iamappo.common.artifact import (
     WEIGHTS,
     Artifact,
@@ -37,10 +35,9 @@ from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
-from iamappo.env.core import RewardTerms
 from iamappo.hierarchy.rules import CentralRule, DivisionRule, LearnedRule
 from iamappo.mappo.config import MAPPOConfig
-from iamappo.mappo.trainer import RewardFn, Task, term_reward, total_reward
+from iamappo.mappo.trainer import RewardFn, Task, attracted_reward, term_reward
 from iamappo.mappo.trainer import train as train_mappo
 from iamappo.stages import distill, imitate
 
@@ -88,13 +85,7 @@ class FinetuneConfig(ConfigBase):
 
 def at_reward(reward: str, w_at: float = 1.0) -> RewardFn:
     """Each agent's share ``[B, N]`` of the AT reward: R + w_at R_at, or R_at alone."""
-    if reward == "R_at":
-        return term_reward("R_at")
-
-    def combined(terms: RewardTerms) -> torch.Tensor:
-        return total_reward(terms) + w_at * terms.share("R_at")
-
-    return combined
+    return term_reward("R_at") if reward == "R_at" else attracted_reward(w_at)
 
 
 def frozen_rule(
