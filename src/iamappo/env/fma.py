@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -10,6 +11,11 @@ import torch
 from iamappo.env import core
 from iamappo.env.config import FMAConfig
 from iamappo.env.core import Events, FMAState, Observation, RewardTerms, Tables
+
+Starts = Callable[[FMAState, torch.Generator], FMAState]
+"""``starts(fresh, generator) -> states``: where an env's episodes begin, given the task's own B
+initial states ``fresh`` and the env's generator. Training may start episodes elsewhere (e.g.
+:class:`~iamappo.hierarchy.starts.StatePool`); evaluation always starts on the task's own."""
 
 
 @dataclasses.dataclass
@@ -51,6 +57,8 @@ class FMAEnv:
         was built (float32).
     Episode end: truncated after T steps, never terminated. Finished envs reset in place; their
         last observation and statistics stay in ``final_obs`` and ``final_state``.
+    Starts: episodes begin on the task's initial states (:func:`~iamappo.env.core.initial_state`)
+        unless ``starts`` (:data:`Starts`) moves them, on reset and on every autoreset.
     """
 
     def __init__(
@@ -60,6 +68,7 @@ class FMAEnv:
         device: str | torch.device = "cpu",
         seed: int = 0,
         check_inputs: bool = True,
+        starts: Starts | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs}: must be >= 1")
@@ -67,6 +76,7 @@ class FMAEnv:
         self.num_envs = num_envs
         self.device = torch.device(device)
         self.check_inputs = check_inputs
+        self.starts = starts
         self.tables = Tables(self.config, self.device)
         self.generator = torch.Generator(device=self.device)
         self.reset(seed)
@@ -76,9 +86,13 @@ class FMAEnv:
         """Start B new episodes; ``seed`` re-seeds the env's generator."""
         if seed is not None:
             self.generator.manual_seed(seed)
-        self.state = core.initial_state(self.config, self.tables, self.num_envs, self.generator)
+        self.state = self._initial()
         self.obs = core.observe(self.config, self.tables, self.state)
         return self.obs
+
+    def _initial(self) -> FMAState:
+        fresh = core.initial_state(self.config, self.tables, self.num_envs, self.generator)
+        return fresh if self.starts is None else self.starts(fresh, self.generator)
 
     @torch.no_grad()
     def step(self, action: torch.Tensor, pattern: torch.Tensor | None = None) -> StepResult:
@@ -101,8 +115,7 @@ class FMAEnv:
         final_state, final_obs = state, obs
         done = truncated | terminated
         if bool(done.any()):
-            fresh = core.initial_state(self.config, self.tables, self.num_envs, self.generator)
-            state = core._where(done, fresh, state)
+            state = core._where(done, self._initial(), state)
             obs = core.observe(self.config, self.tables, state)
         self.state, self.obs = state, obs
         return StepResult(

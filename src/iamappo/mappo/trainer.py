@@ -26,7 +26,7 @@ from iamappo.common.networks import Critic, GaussianActor, RunningMeanStd
 from iamappo.common.run import Run
 from iamappo.env.config import FMAConfig
 from iamappo.env.core import EVENTS, TERMS, FMAState, RewardTerms, observe
-from iamappo.env.fma import FMAEnv
+from iamappo.env.fma import FMAEnv, Starts
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.gae import compute_gae
 
@@ -127,10 +127,12 @@ teacher's shaping, docs/assumptions.md), or one of R's terms alone (ablations)."
 
 @dataclasses.dataclass
 class Task:
-    """What a MAPPO run optimises: who picks the pattern each step, and which reward."""
+    """What a MAPPO run optimises: who picks the pattern each step, which reward, and where
+    its training episodes begin (``starts``; None: the task's own initial states)."""
 
     division: DivisionFn
     reward: RewardFn = total_reward
+    starts: Starts | None = None
 
 
 @dataclasses.dataclass
@@ -418,7 +420,13 @@ def train(
             without it a directory that holds a run is refused (TrainingError).
         init_actor: actor weights to start from (fine-tuning); ignored when resuming.
     """
-    env = FMAEnv(env_config, num_envs=config.num_envs, device=config.device, seed=config.seed)
+    env = FMAEnv(
+        env_config,
+        num_envs=config.num_envs,
+        device=config.device,
+        seed=config.seed,
+        starts=task.starts,
+    )
     # stagger the episodes: with all envs in one phase, each iteration sees one slice of the
     # episode and the value targets swing from iteration to iteration
     env.state.t = torch.randint(

@@ -136,8 +136,10 @@ def _preset(
     tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
     return Preset(
         name=name,
-        teacher8=TeacherConfig(formation=8, env=env, mappo=teacher8, reward="R+split"),
-        teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4),
+        teacher8=TeacherConfig(
+            formation=8, env=env, mappo=teacher8, reward="R+split", starts="scripted"
+        ),
+        teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4, starts="scripted"),
         distill=distill,
         imitate=imitate,
         finetune_ce=FinetuneConfig(rule="ce", mappo=tuned),

@@ -29,11 +29,21 @@ from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
 from iamappo.hierarchy.rollout import actor_policy, evaluate_policy, heuristic_policy, random_policy
 from iamappo.hierarchy.rules import fixed_rule
+from iamappo.hierarchy.starts import StatePool, scripted_pool
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.trainer import REWARDS, Task
 from iamappo.mappo.trainer import train as train_mappo
 
 STAGE = "teacher"
+
+STARTS = ("task", "scripted")
+"""Where a teacher's training episodes may begin (:attr:`TeacherConfig.starts`)."""
+
+POOL_EPISODES = 256
+"""Episodes of the scripted controller recorded for ``starts="scripted"``: 256 x T states."""
+
+POOL_SEED = 1_000_003
+"""Added to the teacher's seed for the pool's episodes: never a training or evaluation seed."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +61,14 @@ class TeacherConfig(ConfigBase):
     pull of the groups' centres together (measured for the F4 teacher, not used); or one term
     alone (``R_f``, ``R_a``, ``R_e``) to check that each part of the task is learnable by
     itself."""
+    starts: str = "task"
+    """Where its training episodes begin: ``task``, the task's own initial states (the
+    paper); ``scripted``, a share ``start_share`` of them from the states the scripted
+    controller visits under the central rule (:func:`~iamappo.hierarchy.starts.scripted_pool`),
+    so the teacher also plays the states a division rule hands it: the split with the pursuer
+    near, the squares to re-unite. Evaluation always starts on the task's own states."""
+    start_share: float = 0.5
+    """The share of training episodes that start from the pool (``starts="scripted"``)."""
     env: FMAConfig = dataclasses.field(default_factory=FMAConfig)
     """The environment the teacher is trained in."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=MAPPOConfig)
@@ -58,6 +76,8 @@ class TeacherConfig(ConfigBase):
 
     def validate(self) -> None:
         self.need(self.reward in REWARDS, "reward", f"must be one of {sorted(REWARDS)}")
+        self.need(self.starts in STARTS, "starts", f"must be one of {list(STARTS)}")
+        self.need(0.0 <= self.start_share <= 1.0, "start_share", "must be in [0, 1]")
         self.need(
             self.formation in self.env.formations,
             "formation",
@@ -75,7 +95,11 @@ def train(
     newest checkpoint bit-identically on CPU. Returns ``out_dir``.
     """
     out = Path(out_dir)
-    task = Task(division=fixed_rule(config.formation), reward=REWARDS[config.reward])
+    task = Task(
+        division=fixed_rule(config.formation),
+        reward=REWARDS[config.reward],
+        starts=training_starts(config),
+    )
     meta = {"stage": STAGE, "config": config.to_dict()}
     learner = train_mappo(
         config.env, config.mappo, task, out, run_meta=meta, resume=resume, progress=progress
@@ -91,6 +115,15 @@ def train(
         network=learner.actor.spec(),
     )
     return out
+
+
+def training_starts(config: TeacherConfig) -> StatePool | None:
+    """Where ``config``'s training episodes begin: None (the task's own initial states) or the
+    scripted controller's pool (seeded ``mappo.seed + POOL_SEED``)."""
+    if config.starts == "task":
+        return None
+    seed = config.mappo.seed + POOL_SEED
+    return scripted_pool(config.env, POOL_EPISODES, seed, config.start_share, config.mappo.device)
 
 
 def load(run_dir: str | Path, device: str = "cpu") -> tuple[GaussianActor, Artifact]:
