@@ -354,3 +354,56 @@ def test_the_trainer_uses_the_tested_losses(tmp_path: Path, monkeypatch) -> None
     run(tmp_path, dataclasses.replace(TINY, total_env_steps=20))
     # one iteration: update_epochs x num_minibatches minibatches, each through both losses
     assert calls == {"surrogate": 4, "value": 4}
+
+
+def _split_partner(c: int, value: float):
+    """A partner that plays a constant action for every agent not in pattern ``c``."""
+
+    def partner(env: FMAEnv, pattern: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        action = torch.full((*pattern.shape, 2), value)
+        return action, pattern == c
+
+    return partner
+
+
+def test_a_partner_plays_the_agent_steps_the_learner_does_not() -> None:
+    # the learner plays F8 agents only; the fixed rule pins every agent to F4: the partner
+    # plays everything, so the env moves exactly as under the partner's constant action
+    task = Task(division=fixed_rule(4), partner=_split_partner(8, 1.0))
+    env = FMAEnv(ENV, num_envs=3, seed=4)
+    twin = FMAEnv(ENV, num_envs=3, seed=4)
+    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY)
+    rollout, _ = collect_rollout(env, learner, task, steps=3)
+    pinned = torch.full((3, ENV.num_agents), 4, dtype=torch.long)
+    for _ in range(3):
+        twin.step(torch.ones(3, ENV.num_agents, 2), pinned)
+    torch.testing.assert_close(env.state.p, twin.state.p)
+    assert rollout.acts is not None and not rollout.acts.any()
+    # the record keeps the learner's own samples, so its ratios stay those of its policy
+    with torch.no_grad():
+        logp = learner.actor.log_prob(learner.actor(rollout.obs), rollout.action)
+    torch.testing.assert_close(logp, rollout.logp, atol=1e-6, rtol=0)
+    # nothing of the learner's was played: its policy's layers get no gradient at all
+    before = {k: v.clone() for k, v in learner.actor.mean.state_dict().items()}
+    learner.update(rollout)
+    for key, value in learner.actor.mean.state_dict().items():
+        assert torch.equal(value, before[key]), key
+
+
+def test_a_partner_that_leaves_every_step_to_the_learner_changes_nothing() -> None:
+    plain, partnered = (
+        MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY) for _ in range(2)
+    )
+    tasks = (TASK, Task(division=fixed_rule(8), partner=_split_partner(8, 1.0)))
+    rollouts = [
+        collect_rollout(FMAEnv(ENV, num_envs=4, seed=2), learner, task, steps=5)[0]
+        for learner, task in zip((plain, partnered), tasks, strict=True)
+    ]
+    assert rollouts[1].acts is not None and rollouts[1].acts.all()
+    torch.testing.assert_close(rollouts[0].reward, rollouts[1].reward)
+    for learner, rollout in zip((plain, partnered), rollouts, strict=True):
+        learner.update(rollout)
+    for (key, a), b in zip(
+        plain.actor.state_dict().items(), partnered.actor.state_dict().values(), strict=True
+    ):
+        torch.testing.assert_close(a, b, msg=key)

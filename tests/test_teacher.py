@@ -11,7 +11,7 @@ from iamappo.common.artifact import RECORD, WEIGHTS
 from iamappo.common.config import load_config
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.lock import LOCK
-from iamappo.env import FMAConfig
+from iamappo.env import FMAConfig, FMAEnv
 from iamappo.mappo import MAPPOConfig
 from iamappo.stages import teacher
 from iamappo.stages.teacher import TeacherConfig
@@ -130,3 +130,48 @@ def test_an_f4_teacher_beats_random_actions(tmp_path: Path) -> None:
     teacher_row, rand = results["teacher"], results["random"]
     assert teacher_row["R"] > 0.7 * rand["R"]  # at least 30 % less penalty
     assert teacher_row["collisions"] < 0.5 * rand["collisions"]
+
+
+def _central_f8() -> TeacherConfig:
+    return TINY.replace(formation=8, division="central")
+
+
+def test_a_central_teacher_learns_its_part_beside_its_partner(tmp_path: Path) -> None:
+    f4 = teacher.train(TINY, tmp_path / "teacher4", progress=False)
+    config = _central_f8()
+    out = teacher.train(config, tmp_path / "teacher8", progress=False, partners=[f4])
+    _, record = teacher.load(out)
+    assert record.upstream == {"teacher4": teacher.load(f4)[1].identity()}
+    assert TeacherConfig.from_dict(record.config).division == "central"
+    # the partner: F4 agents act as the F4 teacher does; the learner's steps are F8's only
+    partner, ids = teacher._partner(config, {4: f4})
+    assert ids == record.upstream
+    env = FMAEnv(config.env, num_envs=3, seed=9)
+    pattern = torch.tensor([[8] * 4 + [4] * 4, [4] * 8, [8] * 8])
+    action, acts = partner(env, pattern)
+    assert torch.equal(acts, pattern == 8)
+    f4_actor = teacher.load(f4)[0]
+    with torch.no_grad():
+        want = f4_actor(env.observe_team(pattern)[0])
+    torch.testing.assert_close(action[pattern == 4], want[pattern == 4])
+
+
+def test_partners_are_checked_before_any_training(tmp_path: Path) -> None:
+    f4 = teacher.train(TINY, tmp_path / "teacher4", progress=False)
+    with pytest.raises(ConfigError, match=r"needs a partner teacher for each formation \[4\]"):
+        teacher.train(_central_f8(), tmp_path / "a", progress=False)
+    with pytest.raises(ConfigError, match="division='fixed' pins every agent"):
+        teacher.train(TINY.replace(formation=8), tmp_path / "b", progress=False, partners=[f4])
+    with pytest.raises(ConfigError, match="two partners of F4"):
+        teacher.train(_central_f8(), tmp_path / "c", progress=False, partners=[f4, f4])
+    f8 = teacher.train(TINY.replace(formation=8), tmp_path / "teacher8", progress=False)
+    with pytest.raises(ConfigError, match="is a teacher of F8"):
+        teacher.train(_central_f8(), tmp_path / "d", progress=False, partners={4: f8})
+    other_env = teacher.train(
+        TINY.replace(env={"episode_length": 9}), tmp_path / "t4b", progress=False
+    )
+    with pytest.raises(ConfigError, match="trained on this teacher's env"):
+        teacher.train(_central_f8(), tmp_path / "e", progress=False, partners=[other_env])
+    with pytest.raises(ConfigError, match=r"TeacherConfig\.division='mixed'"):
+        TeacherConfig(division="mixed")
+    assert not any((tmp_path / d).exists() and any((tmp_path / d).iterdir()) for d in "abcde")

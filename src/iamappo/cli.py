@@ -158,7 +158,7 @@ def _teacher(args: argparse.Namespace) -> None:
     from iamappo.stages import teacher
 
     config = _teacher_config(args)
-    out = teacher.train(config, args.out, resume=args.resume)
+    out = teacher.train(config, args.out, resume=args.resume, partners=args.partner)
     print(f"teacher F{config.formation} written to {out}")
     print(f"evaluate it: iamappo evaluate-teacher --run {out}")
 
@@ -744,6 +744,14 @@ def _teacher_args(p: argparse.ArgumentParser) -> None:
         help="the paper's R; R+split, R plus the R_f each agent's F4 team would have while "
         "in F8; R+R_at, R plus the pull of the groups' centres together; or one term alone "
         "to check it is learnable by itself (default: R, or the --config file's)",
+    )
+    p.add_argument(
+        "--partner",
+        type=_path,
+        action="append",
+        metavar="DIR",
+        help="with division=central: a teacher of another formation that plays the agents "
+        "the central rule puts there (once per other formation)",
     )
     _device(p, trains=True)
     _overrides(

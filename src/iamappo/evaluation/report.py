@@ -110,9 +110,12 @@ class Claim:
     numbers: str
 
 
-def r_at_trend(metrics_csv: str | Path, fraction: float = 0.2) -> tuple[float, float]:
-    """Mean ``episode/R_at`` over the first and the last ``fraction`` of the logged episodes."""
-    values = [v for v in read_csv(metrics_csv)["episode/R_at"] if math.isfinite(v)]
+def r_at_trend(
+    metrics_csv: str | Path, fraction: float = 0.2, column: str = "episode/R_at"
+) -> tuple[float, float]:
+    """Mean of ``column`` (R_at unless told) over the first and the last ``fraction`` of the
+    logged episodes."""
+    values = [v for v in read_csv(metrics_csv)[column] if math.isfinite(v)]
     if not values:
         raise ValueError(f"{metrics_csv}: no finished episodes logged")
     k = max(1, int(len(values) * fraction))

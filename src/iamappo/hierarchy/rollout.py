@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import torch
 
@@ -128,6 +128,19 @@ def actor_policy(actor: GaussianActor, actions: str = "mean") -> Policy:
             return actor(h) if actions == "mean" else actor.sample(h, env.generator)[0]
 
     return policy
+
+
+def actions_by_pattern(
+    actors: Mapping[int, GaussianActor], h: torch.Tensor, pattern: torch.Tensor
+) -> torch.Tensor:
+    """``[B, N, 2]``: each agent's mean action by the actor of the pattern it holds,
+    ``actors[c_i](h'_i)`` for ``h [B, N, obs_dim]`` (h'_i under ``pattern [B, N]``); zero for an
+    agent whose pattern has no actor."""
+    action = torch.zeros((*h.shape[:-1], 2), device=h.device)
+    with torch.no_grad():
+        for c, actor in actors.items():
+            action = torch.where((pattern == c).unsqueeze(-1), actor(h), action)
+    return action
 
 
 def summarise(episode: Episode) -> dict[str, float]:

@@ -37,6 +37,12 @@ DivisionFn = Callable[[FMAEnv], torch.Tensor]
 """``division(env) -> pattern [B, N]`` (long, formation sizes): who holds which pattern this
 step, e.g. a :class:`~iamappo.hierarchy.rules.DivisionRule`."""
 
+PartnerFn = Callable[[FMAEnv, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+"""``partner(env, pattern) -> (action [B, N, 2], learner_acts [B, N] bool)``: a fixed policy
+for the agent-steps the learner does not play (e.g. the F4 teacher for the agents the central
+rule splits off while an F8 teacher learns); the learner acts, and learns, where
+``learner_acts``."""
+
 EPISODE_COLUMNS = (
     "episode/R",
     *(f"episode/{name}" for name in TERMS),
@@ -127,12 +133,14 @@ teacher's shaping, docs/assumptions.md), or one of R's terms alone (ablations)."
 
 @dataclasses.dataclass
 class Task:
-    """What a MAPPO run optimises: who picks the pattern each step, which reward, and where
-    its training episodes begin (``starts``; None: the task's own initial states)."""
+    """What a MAPPO run optimises: who picks the pattern each step, which reward, where its
+    training episodes begin (``starts``; None: the task's own initial states), and who plays
+    the agent-steps the learner does not (``partner``; None: the learner plays them all)."""
 
     division: DivisionFn
     reward: RewardFn = total_reward
     starts: Starts | None = None
+    partner: PartnerFn | None = None
 
 
 @dataclasses.dataclass
@@ -141,12 +149,13 @@ class Rollout:
 
     obs: torch.Tensor  # [T, B, N, obs_dim] h'_i
     state: torch.Tensor  # [T, B, state_dim] s
-    action: torch.Tensor  # [T, B, N, 2]
+    action: torch.Tensor  # [T, B, N, 2] the learner's samples (a partner's steps: unplayed)
     logp: torch.Tensor  # [T, B, N] log pi_old(a | o)
     value: torch.Tensor  # [T, B, N] (agent credit) or [T, B] (team) V_old(s), normalised units
     reward: torch.Tensor  # like value
     next_value: torch.Tensor  # like value: bootstrap after t (denormalised), 0 if terminated
     done: torch.Tensor  # [T, B] bool
+    acts: torch.Tensor | None = None  # [T, B, N] bool: the learner's agent-steps (None: all)
 
 
 class MAPPO:
@@ -210,6 +219,7 @@ class MAPPO:
             targets = returns
         t, b, n = rollout.logp.shape
         flat = t * b
+        acts = None if rollout.acts is None else rollout.acts.reshape(flat, n)
         obs = rollout.obs.reshape(flat, n, -1)
         action = rollout.action.reshape(flat, n, 2)
         logp_old = rollout.logp.reshape(flat, n)
@@ -232,6 +242,7 @@ class MAPPO:
                     v_old[idx],
                     target[idx],
                     stats,
+                    None if acts is None else acts[idx],
                 )
         # input statistics move between iterations only, so the ratio of the first minibatch is 1
         if c.update_obs_norm:
@@ -261,16 +272,26 @@ class MAPPO:
         v_old: torch.Tensor,
         target: torch.Tensor,
         stats: dict[str, list[float]],
+        acts: torch.Tensor | None = None,
     ) -> None:
         c = self.config
         # policy: clipped surrogate, each agent a sample; [M, 1] advantages (team credit) are
-        # shared by the agents of an env
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        # shared by the agents of an env. With a partner, only the learner's agent-steps
+        # (``acts [M, N]``) count, in the advantages' statistics as in the loss.
+        if acts is None:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        else:
+            own = adv.expand_as(acts)[acts]
+            if own.numel() > 1:  # else nothing of the learner's to normalise by, or to learn
+                adv = (adv - own.mean()) / (own.std() + 1e-8)
         logp = self.actor.log_prob(self.actor(obs), action)  # [M, N]
         logratio = logp - logp_old
         ratio = logratio.exp()
         pg_loss = clipped_surrogate(ratio, adv, c.clip_coef)
-        actor_loss = pg_loss.mean() - c.ent_coef * self.actor.entropy()
+        if acts is not None:
+            pg_loss = pg_loss * acts * (acts.numel() / acts.sum().clamp_min(1))
+        pg = pg_loss.mean()
+        actor_loss = pg - c.ent_coef * self.actor.entropy()
         # value: PPO2-style clipped loss in normalised units
         v = self.critic(state).reshape(v_old.shape)
         value_loss = clipped_value_loss(v, v_old, target, c.value_clip).mean()
@@ -288,7 +309,7 @@ class MAPPO:
             nn.utils.clip_grad_norm_(module.parameters(), c.max_grad_norm)
             opt.step()
         with torch.no_grad():
-            stats["pg"].append(float(pg_loss.mean()))
+            stats["pg"].append(float(pg))
             stats["v"].append(float(value_loss))
             stats["kl"].append(float(((ratio - 1) - logratio).mean()))
             stats["clip"].append(float(((ratio - 1).abs() > c.clip_coef).float().mean()))
@@ -342,8 +363,13 @@ def collect_rollout(
             obs = env.observe_team(pattern)[0]
             state = env.obs.state
             action, logp = learner.actor.sample(obs, learner.action_rng)
+            played = action
+            if task.partner is not None:  # the record keeps the learner's own sample
+                other, acts = task.partner(env, pattern)
+                played = torch.where(acts.unsqueeze(-1), action, other)
+                records["acts"].append(acts)
             value = learner.critic(state)
-            result = env.step(action, pattern)
+            result = env.step(played, pattern)
             next_value = torch.zeros_like(value)
             reward = task.reward(result.reward)
             if reward.shape != result.reward.agent.shape[:2]:
@@ -379,8 +405,9 @@ def collect_rollout(
         done = per_env(torch.stack(records["done"]), values)
         next_value = torch.where(done, torch.stack(records["next_value"]), after)
     rollout = Rollout(
-        **{k: torch.stack(v) for k, v in records.items() if k != "next_value"},
+        **{k: torch.stack(v) for k, v in records.items() if k not in ("next_value", "acts")},
         next_value=next_value,
+        acts=torch.stack(records["acts"]) if records["acts"] else None,
     )
     return rollout, finished
 

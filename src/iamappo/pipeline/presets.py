@@ -137,7 +137,12 @@ def _preset(
     return Preset(
         name=name,
         teacher8=TeacherConfig(
-            formation=8, env=env, mappo=teacher8, reward="R+split", starts="scripted"
+            formation=8,
+            env=env,
+            mappo=teacher8,
+            reward="R+split",
+            starts="scripted",
+            division="central",
         ),
         teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4, starts="scripted"),
         distill=distill,
@@ -154,8 +159,8 @@ def _seconds(*values: float) -> dict[str, float]:
 
 
 STAGES = (
-    "teacher8",
     "teacher4",
+    "teacher8",
     "distill",
     "imitate",
     "finetune_ce",
@@ -166,8 +171,8 @@ STAGES = (
 """The pipeline's stage directories, in the order they run."""
 
 UPSTREAM: dict[str, tuple[str, ...]] = {
-    "teacher8": (),
     "teacher4": (),
+    "teacher8": ("teacher4",),
     "distill": ("teacher8", "teacher4"),
     "imitate": ("distill",),
     "finetune_ce": ("distill",),
@@ -219,7 +224,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(),
         finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
-        seconds=_seconds(385, 380, 440, 60, 600, 600, 50, 30),
+        seconds=_seconds(380, 385, 440, 60, 600, 600, 50, 30),
     ),
     "quick": _preset(
         "quick",
@@ -237,7 +242,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(episodes=128, epochs=20),
         finetune_mappo={"total_env_steps": 200_000},
         episodes=300,
-        seconds=_seconds(171, 143, 64, 22, 74, 80, 31, 18),
+        seconds=_seconds(143, 171, 64, 22, 74, 80, 31, 18),
     ),
     "smoke": _preset(
         "smoke",

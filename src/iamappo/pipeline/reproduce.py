@@ -2,8 +2,11 @@
 
 Stages, each in its own directory under the run root::
 
-    teacher8  teacher4  ->  distill  ->  imitate  ->  finetune_ce  finetune_il  ->  evaluate
+    teacher4  ->  teacher8  ->  distill  ->  imitate  ->  finetune_ce  finetune_il  ->  evaluate
     ->  report
+
+(the F8 teacher learns under the central rule with the F4 teacher as its partner, so it comes
+second).
 
 A stage is cached by its record (``artifact.json``, :mod:`iamappo.common.artifact`): it is
 trusted when the record reads back with every file's sha256 intact, its ``config`` is the one
@@ -286,11 +289,15 @@ class Pipeline:
             return name, ran, failure
 
     def _teacher(self, name: str, config: teacher.TeacherConfig) -> Path:
+        central = config.division == "central"
+        partners = {int(up.removeprefix("teacher")): self.root / up for up in UPSTREAM[name]}
         return self.stage(
             name,
             config,
-            [],
-            lambda out, resume: teacher.train(config, out, resume, self.progress),
+            list(UPSTREAM[name]) if central else [],
+            lambda out, resume: teacher.train(
+                config, out, resume, self.progress, partners if central else None
+            ),
         )
 
     def _distill(self) -> Path:

@@ -42,7 +42,14 @@ from iamappo.common.networks import INPUTS, GaussianActor
 from iamappo.common.run import Run, restore, snapshot
 from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
-from iamappo.hierarchy.rollout import Policy, actor_policy, evaluate_policy, rollout, summarise
+from iamappo.hierarchy.rollout import (
+    Policy,
+    actions_by_pattern,
+    actor_policy,
+    evaluate_policy,
+    rollout,
+    summarise,
+)
 from iamappo.hierarchy.rules import fixed_rule, make_rule
 from iamappo.stages import teacher
 from iamappo.stages.teacher import TeacherConfig
@@ -197,6 +204,16 @@ class Teachers:
         return {f"teacher{c}": identity for c, identity in self.ids.items()}
 
 
+def teachers_policy(teachers: Teachers) -> Policy:
+    """The teachers acting together: every agent by the teacher of the pattern it holds, with
+    its mean action (what pi_s is distilled to be)."""
+
+    def acting(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
+        return actions_by_pattern(teachers.actors, env.observe_team(pattern)[0], pattern)
+
+    return acting
+
+
 def load_teachers(teacher_dirs: TeacherDirs, device: str = "cpu") -> Teachers:
     """Load one teacher per formation of their common env; raise CheckpointError otherwise.
 
@@ -340,12 +357,8 @@ def student_states(
 
     def labelled(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
         h = env.observe_team(pattern)[0]
-        with torch.no_grad():
-            label = torch.zeros((*h.shape[:-1], 2), device=h.device)
-            for c, teacher_actor in teachers.actors.items():
-                label = torch.where((pattern == c).unsqueeze(-1), teacher_actor(h), label)
         obs_parts.append(h.flatten(0, 1))
-        action_parts.append(label.flatten(0, 1))
+        action_parts.append(actions_by_pattern(teachers.actors, h, pattern).flatten(0, 1))
         return act(env, pattern)
 
     rules = [fixed_rule(c) for c in teachers.actors] + [make_rule("ce")]

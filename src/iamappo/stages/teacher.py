@@ -12,8 +12,11 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import torch
 
 from iamappo.common.artifact import (
     RECORD,
@@ -27,14 +30,24 @@ from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
-from iamappo.hierarchy.rollout import actor_policy, evaluate_policy, heuristic_policy, random_policy
-from iamappo.hierarchy.rules import fixed_rule
+from iamappo.env.fma import FMAEnv
+from iamappo.hierarchy.rollout import (
+    actions_by_pattern,
+    actor_policy,
+    evaluate_policy,
+    heuristic_policy,
+    random_policy,
+)
+from iamappo.hierarchy.rules import fixed_rule, make_rule
 from iamappo.hierarchy.starts import StatePool, scripted_pool
 from iamappo.mappo.config import MAPPOConfig
-from iamappo.mappo.trainer import REWARDS, Task
+from iamappo.mappo.trainer import REWARDS, PartnerFn, Task
 from iamappo.mappo.trainer import train as train_mappo
 
 STAGE = "teacher"
+
+DIVISIONS = ("fixed", "central")
+"""Who holds which pattern in a teacher's training episodes (:attr:`TeacherConfig.division`)."""
 
 STARTS = ("task", "scripted")
 """Where a teacher's training episodes may begin (:attr:`TeacherConfig.starts`)."""
@@ -69,6 +82,13 @@ class TeacherConfig(ConfigBase):
     near, the squares to re-unite. Evaluation always starts on the task's own states."""
     start_share: float = 0.5
     """The share of training episodes that start from the pool (``starts="scripted"``)."""
+    division: str = "fixed"
+    """Who holds which pattern in its training episodes: ``fixed``, every agent pinned to
+    ``formation`` (the paper); ``central``, the central rule decides, the teacher plays and
+    learns the agent-steps in ``formation``, and the other formations' teachers (its
+    *partners*, trained before it) play the rest, so it learns its part of the hierarchy it
+    will be distilled for: an F8 teacher that holds the octagon tight while the rule will split
+    it, and re-unites the squares its F4 partner leaves (the presets' F8 teacher)."""
     env: FMAConfig = dataclasses.field(default_factory=FMAConfig)
     """The environment the teacher is trained in."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=MAPPOConfig)
@@ -78,6 +98,7 @@ class TeacherConfig(ConfigBase):
         self.need(self.reward in REWARDS, "reward", f"must be one of {sorted(REWARDS)}")
         self.need(self.starts in STARTS, "starts", f"must be one of {list(STARTS)}")
         self.need(0.0 <= self.start_share <= 1.0, "start_share", "must be in [0, 1]")
+        self.need(self.division in DIVISIONS, "division", f"must be one of {list(DIVISIONS)}")
         self.need(
             self.formation in self.env.formations,
             "formation",
@@ -86,21 +107,40 @@ class TeacherConfig(ConfigBase):
 
 
 def train(
-    config: TeacherConfig, out_dir: str | Path, resume: bool = False, progress: bool = True
+    config: TeacherConfig,
+    out_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    partners: Mapping[int, str | Path] | Sequence[str | Path] | None = None,
 ) -> Path:
     """Train teacher pi^c; write its artifact (``artifact.json`` + ``weights.safetensors``).
 
     ``out_dir`` also holds ``checkpoints/``, ``metrics.csv`` and ``tensorboard/``. A directory
     that holds a run is refused unless ``resume`` (TrainingError); resuming continues from the
     newest checkpoint bit-identically on CPU. Returns ``out_dir``.
+
+    ``partners``: with ``division="central"``, the run directory of a teacher for each other
+    formation of ``env`` (by formation size, or a list keyed by each record's formation),
+    recorded as the run's upstream (``teacherC``); refused (ConfigError) when one is missing,
+    of another formation or another env, and with ``division="fixed"``.
     """
     out = Path(out_dir)
+    if config.division == "fixed":
+        if partners:
+            raise ConfigError(
+                "partners are given, but division='fixed' pins every agent to the teacher's "
+                "formation: pass division=central, or no partners"
+            )
+        division, partner, upstream = fixed_rule(config.formation), None, {}
+    else:
+        division, (partner, upstream) = make_rule("ce"), _partner(config, partners or {})
     task = Task(
-        division=fixed_rule(config.formation),
+        division=division,
         reward=REWARDS[config.reward],
         starts=training_starts(config),
+        partner=partner,
     )
-    meta = {"stage": STAGE, "config": config.to_dict()}
+    meta = {"stage": STAGE, "config": config.to_dict(), "upstream": upstream}
     learner = train_mappo(
         config.env, config.mappo, task, out, run_meta=meta, resume=resume, progress=progress
     )
@@ -110,11 +150,51 @@ def train(
         kind="actor",
         files={WEIGHTS: state_bytes(learner.actor)},
         config=config.to_dict(),
-        upstream={},
+        upstream=upstream,
         env=config.env.to_dict(),
         network=learner.actor.spec(),
     )
     return out
+
+
+def _partner(
+    config: TeacherConfig, given: Mapping[int, str | Path] | Sequence[str | Path]
+) -> tuple[PartnerFn, dict[str, dict[str, Any]]]:
+    """The partner policy of a ``division="central"`` teacher (every agent outside its
+    formation by the teacher of the pattern it holds) and the partners' identities."""
+    partners: dict[int, str | Path] = {}
+    for key, path in given.items() if isinstance(given, Mapping) else enumerate(given):
+        c = key if isinstance(given, Mapping) else _formation_of(path)
+        if c in partners:
+            raise ConfigError(f"two partners of F{c}: {partners[c]} and {path}; pass one")
+        partners[c] = path
+    others = [c for c in config.env.formations if c != config.formation]
+    if sorted(partners) != sorted(others):
+        raise ConfigError(
+            f"division='central' needs a partner teacher for each formation {others} (the "
+            f"agents the central rule puts there); got {sorted(partners)}: pass --partner DIR "
+            "for each"
+        )
+    actors, ids = {}, {}
+    for c, path in partners.items():
+        actor, artifact = load(path, config.mappo.device)
+        given = TeacherConfig.from_dict(artifact.config)
+        if given.formation != c or given.env != config.env:
+            raise ConfigError(
+                f"partner {path} is a teacher of F{given.formation} on its own env; the F{c} "
+                f"partner must be a teacher of F{c} trained on this teacher's env"
+            )
+        actors[c], ids[f"teacher{c}"] = actor, artifact.identity()
+
+    def partner(env: FMAEnv, pattern: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        action = actions_by_pattern(actors, env.observe_team(pattern)[0], pattern)
+        return action, pattern == config.formation
+
+    return partner, ids
+
+
+def _formation_of(path: str | Path) -> int:
+    return TeacherConfig.from_dict(read_artifact(path, stage=STAGE, kind="actor").config).formation
 
 
 def training_starts(config: TeacherConfig) -> StatePool | None:
