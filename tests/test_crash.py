@@ -37,7 +37,7 @@ from iamappo.stages import teacher
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 SMOKE = PRESETS["smoke"]
-TEACHER = SMOKE.teacher8.replace(mappo={"checkpoint_every": 2})
+TEACHER = SMOKE.teacher4.replace(mappo={"checkpoint_every": 2})
 """The smoke teacher with a checkpoint every 2 of its 13 iterations (so old ones are pruned)."""
 TRAINED = ("teacher8", "teacher4", "distill", "imitate", "finetune_ce", "finetune_il")
 

@@ -191,24 +191,26 @@ def test_a_stage_interrupted_under_another_configuration_starts_again(
     )
     pipeline = Pipeline(root, longer, progress=False)
     pipeline.run()
-    assert pipeline.ran == list(STAGES[1:])
+    assert pipeline.ran == list(STAGES)  # the F8 teacher learns beside teacher4: it too
     rows = (root / "teacher4" / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 15  # 2,400 env-steps of 160 each, none left from the first run
 
 
 def test_the_eta_side_by_side_is_the_longest_chain_of_stages() -> None:
-    # smoke: teacher 2 s, distill 2, imitate 1 then finetune_il 2, evaluate 2, report 8; the
-    # stages that share the CPUs (teacher, imitate, finetune_il) are 1.2x slower on one core
+    # smoke: teacher4 2 s then teacher8 2, distill 2, imitate 1 then finetune_il 2, evaluate
+    # 2, report 8; the stages that share the CPUs (imitate, finetune_il) are 1.2x slower on
+    # one core
     assert SMOKE.eta_minutes() == pytest.approx(21 / 60)
-    assert SMOKE.eta_minutes(jobs=2) == pytest.approx(((2 + 1 + 2) * 1.2 + 2 + 2 + 8) / 60)
+    assert SMOKE.eta_minutes(jobs=2) == pytest.approx(((1 + 2) * 1.2 + 2 + 2 + 2 + 2 + 8) / 60)
 
 
 def test_a_stage_nothing_can_run_beside_takes_every_cpu() -> None:
     assert upstream_of("finetune_il") == {"teacher8", "teacher4", "distill", "imitate"}
-    assert upstream_of("teacher8") == set()
-    assert {name for name in STAGES if alone(name)} == {"distill", "evaluate", "report"}
-    assert [stage_threads(name, 2, 2) for name in STAGES] == [1, 1, 2, 1, 1, 1, 2, 2]
-    assert stage_threads("teacher8", 16, 3) == 5 and stage_threads("evaluate", 16, 3) == 16
+    assert upstream_of("teacher8") == {"teacher4"} and upstream_of("teacher4") == set()
+    alone_stages = {"teacher4", "teacher8", "distill", "evaluate", "report"}
+    assert {name for name in STAGES if alone(name)} == alone_stages
+    assert [stage_threads(name, 2, 2) for name in STAGES] == [2, 2, 2, 1, 1, 1, 2, 2]
+    assert stage_threads("finetune_ce", 16, 3) == 5 and stage_threads("teacher8", 16, 3) == 16
     assert stage_threads("imitate", 1, 2) == 1
 
 
@@ -305,13 +307,13 @@ def test_reading_a_run_takes_no_lock_and_writing_it_is_refused(
 def test_a_finished_stage_is_not_restarted_by_a_resume_without_checkpoints(
     smoke_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    out = Path(shutil.copytree(smoke_run / "teacher8", tmp_path / "teacher8"))  # no run around it
+    out = Path(shutil.copytree(smoke_run / "teacher4", tmp_path / "teacher4"))  # no run around it
     shutil.rmtree(out / "checkpoints")
     before = {p.name: p.read_bytes() for p in (out / RECORD, out / WEIGHTS, out / "metrics.csv")}
     with pytest.raises(TrainingError, match=r"holds a finished teacher.*delete it or choose"):
-        teacher.train(SMOKE.teacher8, out, resume=True, progress=False)
+        teacher.train(SMOKE.teacher4, out, resume=True, progress=False)
     tiny = ["mappo.total_env_steps=40", "mappo.num_envs=4", "mappo.rollout_steps=5"]
-    argv = ["teacher", "--formation", "8", "--out", str(out), "--resume", *tiny]
+    argv = ["teacher", "--formation", "4", "--out", str(out), "--resume", *tiny]
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "holds a finished teacher" in err, err
@@ -382,7 +384,7 @@ def test_a_teacher_written_behind_the_cache_is_run_again(smoke_run: Path, tmp_pa
     root = copy(smoke_run, tmp_path)
     shutil.rmtree(root / "teacher8")
     other = SMOKE.teacher8.replace(mappo={"seed": 5})
-    teacher.train(other, root / "teacher8", progress=False)
+    teacher.train(other, root / "teacher8", progress=False, partners=[root / "teacher4"])
     assert read_artifact(root / "teacher8").files != read_artifact(smoke_run / "teacher8").files
     pipeline = Pipeline(root, SMOKE, progress=False)
     pipeline.run()

@@ -1,20 +1,15 @@
-"""Where training episodes begin: StatePool, the scripted pool, the teachers' option."""
+"""Where training episodes begin: StatePool and the scripted controller's pool."""
 
 import dataclasses
-from pathlib import Path
 
 import pytest
 import torch
 
-from iamappo.common.errors import ConfigError
 from iamappo.env import FMAConfig
 from iamappo.env.fma import FMAEnv
 from iamappo.hierarchy.rollout import heuristic_policy, rollout
 from iamappo.hierarchy.rules import make_rule
 from iamappo.hierarchy.starts import KINEMATIC, StatePool, scripted_pool
-from iamappo.mappo import MAPPOConfig
-from iamappo.stages import teacher
-from iamappo.stages.teacher import POOL_EPISODES, TeacherConfig, training_starts
 
 SHORT = FMAConfig(episode_length=6)
 
@@ -108,40 +103,3 @@ def test_the_scripted_pool_is_the_scripted_controllers_play_under_the_central_ru
     for t in (0, 17, 39):  # state after step t, env b, is pool row t * B + b
         assert torch.equal(pool.states["p"][t * 6 : (t + 1) * 6], episode.states[t + 1].p)
         assert torch.equal(pool.states["pattern"][t * 6 : (t + 1) * 6], episode.pattern[t])
-
-
-TINY = TeacherConfig(
-    formation=4,
-    env=FMAConfig(episode_length=8),
-    mappo=MAPPOConfig(
-        num_envs=4,
-        rollout_steps=8,
-        total_env_steps=64,
-        update_epochs=1,
-        num_minibatches=2,
-        hidden_sizes=(8,),
-    ),
-)
-
-
-def test_a_teacher_trains_from_the_scripted_pool(tmp_path: Path) -> None:
-    assert training_starts(TINY) is None  # the paper's: the task's own initial states
-    config = TINY.replace(starts="scripted", start_share=0.25)
-    pool = training_starts(config)
-    assert pool is not None and len(pool) == POOL_EPISODES * 8 and pool.share == 0.25
-    # seeded from the teacher's seed: another seed records other episodes
-    other = training_starts(config.replace(mappo={"seed": 1}))
-    assert other is not None and not torch.equal(pool.states["p"], other.states["p"])
-    out = teacher.train(config, tmp_path / "f4", progress=False)
-    _, record = teacher.load(out)
-    assert TeacherConfig.from_dict(record.config) == config
-
-
-def test_bad_start_options_name_the_field() -> None:
-    with pytest.raises(ConfigError, match=r"TeacherConfig\.starts='demo'"):
-        TeacherConfig(starts="demo")
-    with pytest.raises(ConfigError, match=r"TeacherConfig\.start_share=2"):
-        TeacherConfig(start_share=2.0)
-    # a record written before the option existed loads as what it was
-    old = {k: v for k, v in TINY.to_dict().items() if k not in ("starts", "start_share")}
-    assert TeacherConfig.from_dict(old).starts == "task"

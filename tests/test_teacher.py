@@ -14,7 +14,7 @@ from iamappo.common.lock import LOCK
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.mappo import MAPPOConfig
 from iamappo.stages import teacher
-from iamappo.stages.teacher import TeacherConfig
+from iamappo.stages.teacher import POOL_EPISODES, TeacherConfig, training_starts
 
 TINY = TeacherConfig(
     formation=4,
@@ -175,3 +175,26 @@ def test_partners_are_checked_before_any_training(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"TeacherConfig\.division='mixed'"):
         TeacherConfig(division="mixed")
     assert not any((tmp_path / d).exists() and any((tmp_path / d).iterdir()) for d in "abcde")
+
+
+def test_a_teacher_trains_from_the_scripted_pool(tmp_path: Path) -> None:
+    assert training_starts(TINY) is None  # the paper's: the task's own initial states
+    config = TINY.replace(starts="scripted", start_share=0.25)
+    pool = training_starts(config)
+    assert pool is not None and len(pool) == POOL_EPISODES * 8 and pool.share == 0.25
+    # seeded from the teacher's seed: another seed records other episodes
+    other = training_starts(config.replace(mappo={"seed": 1}))
+    assert other is not None and not torch.equal(pool.states["p"], other.states["p"])
+    out = teacher.train(config, tmp_path / "f4", progress=False)
+    _, record = teacher.load(out)
+    assert TeacherConfig.from_dict(record.config) == config
+
+
+def test_bad_start_options_name_the_field() -> None:
+    with pytest.raises(ConfigError, match=r"TeacherConfig\.starts='demo'"):
+        TeacherConfig(starts="demo")
+    with pytest.raises(ConfigError, match=r"TeacherConfig\.start_share=2"):
+        TeacherConfig(start_share=2.0)
+    # a record written before the option existed loads as what it was
+    old = {k: v for k, v in TINY.to_dict().items() if k not in ("starts", "start_share")}
+    assert TeacherConfig.from_dict(old).starts == "task"
