@@ -359,7 +359,7 @@ def test_the_trainer_uses_the_tested_losses(tmp_path: Path, monkeypatch) -> None
 def _split_partner(c: int, value: float):
     """A partner that plays a constant action for every agent not in pattern ``c``."""
 
-    def partner(env: FMAEnv, pattern: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def partner(h: torch.Tensor, pattern: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         action = torch.full((*pattern.shape, 2), value)
         return action, pattern == c
 

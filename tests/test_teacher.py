@@ -148,7 +148,7 @@ def test_a_central_teacher_learns_its_part_beside_its_partner(tmp_path: Path) ->
     assert ids == record.upstream
     env = FMAEnv(config.env, num_envs=3, seed=9)
     pattern = torch.tensor([[8] * 4 + [4] * 4, [4] * 8, [8] * 8])
-    action, acts = partner(env, pattern)
+    action, acts = partner(env.observe_team(pattern)[0], pattern)
     assert torch.equal(acts, pattern == 8)
     f4_actor = teacher.load(f4)[0]
     with torch.no_grad():

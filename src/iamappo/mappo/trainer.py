@@ -37,8 +37,9 @@ DivisionFn = Callable[[FMAEnv], torch.Tensor]
 """``division(env) -> pattern [B, N]`` (long, formation sizes): who holds which pattern this
 step, e.g. a :class:`~iamappo.hierarchy.rules.DivisionRule`."""
 
-PartnerFn = Callable[[FMAEnv, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
-"""``partner(env, pattern) -> (action [B, N, 2], learner_acts [B, N] bool)``: a fixed policy
+PartnerFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+"""``partner(h, pattern) -> (action [B, N, 2], learner_acts [B, N] bool)``, given h'_i
+``[B, N, obs_dim]`` under ``pattern [B, N]`` (the learner's own input): a fixed policy
 for the agent-steps the learner does not play (e.g. the F4 teacher for the agents the central
 rule splits off while an F8 teacher learns); the learner acts, and learns, where
 ``learner_acts``."""
@@ -288,7 +289,7 @@ class MAPPO:
         logratio = logp - logp_old
         ratio = logratio.exp()
         pg_loss = clipped_surrogate(ratio, adv, c.clip_coef)
-        if acts is not None:
+        if acts is not None:  # the mean over the learner's agent-steps only
             pg_loss = pg_loss * acts * (acts.numel() / acts.sum().clamp_min(1))
         pg = pg_loss.mean()
         actor_loss = pg - c.ent_coef * self.actor.entropy()
@@ -365,7 +366,7 @@ def collect_rollout(
             action, logp = learner.actor.sample(obs, learner.action_rng)
             played = action
             if task.partner is not None:  # the record keeps the learner's own sample
-                other, acts = task.partner(env, pattern)
+                other, acts = task.partner(obs, pattern)
                 played = torch.where(acts.unsqueeze(-1), action, other)
                 records["acts"].append(acts)
             value = learner.critic(state)

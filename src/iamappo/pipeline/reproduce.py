@@ -289,15 +289,13 @@ class Pipeline:
             return name, ran, failure
 
     def _teacher(self, name: str, config: teacher.TeacherConfig) -> Path:
-        central = config.division == "central"
-        partners = {int(up.removeprefix("teacher")): self.root / up for up in UPSTREAM[name]}
+        upstream = list(UPSTREAM[name]) if config.division == "central" else []
+        partners = [self.root / up for up in upstream]  # keyed by each record's formation
         return self.stage(
             name,
             config,
-            list(UPSTREAM[name]) if central else [],
-            lambda out, resume: teacher.train(
-                config, out, resume, self.progress, partners if central else None
-            ),
+            upstream,
+            lambda out, resume: teacher.train(config, out, resume, self.progress, partners),
         )
 
     def _distill(self) -> Path:

@@ -30,7 +30,6 @@ from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
-from iamappo.env.fma import FMAEnv
 from iamappo.hierarchy.rollout import (
     actions_by_pattern,
     actor_policy,
@@ -162,39 +161,32 @@ def _partner(
 ) -> tuple[PartnerFn, dict[str, dict[str, Any]]]:
     """The partner policy of a ``division="central"`` teacher (every agent outside its
     formation by the teacher of the pattern it holds) and the partners' identities."""
-    partners: dict[int, str | Path] = {}
-    for key, path in given.items() if isinstance(given, Mapping) else enumerate(given):
-        c = key if isinstance(given, Mapping) else _formation_of(path)
-        if c in partners:
-            raise ConfigError(f"two partners of F{c}: {partners[c]} and {path}; pass one")
-        partners[c] = path
-    others = [c for c in config.env.formations if c != config.formation]
-    if sorted(partners) != sorted(others):
-        raise ConfigError(
-            f"division='central' needs a partner teacher for each formation {others} (the "
-            f"agents the central rule puts there); got {sorted(partners)}: pass --partner DIR "
-            "for each"
-        )
-    actors, ids = {}, {}
-    for c, path in partners.items():
+    items = given.items() if isinstance(given, Mapping) else ((None, path) for path in given)
+    actors, ids, paths = {}, {}, {}
+    for key, path in items:
         actor, artifact = load(path, config.mappo.device)
-        given = TeacherConfig.from_dict(artifact.config)
-        if given.formation != c or given.env != config.env:
+        trained = TeacherConfig.from_dict(artifact.config)
+        c = trained.formation if key is None else key
+        if trained.formation != c or trained.env != config.env:
             raise ConfigError(
-                f"partner {path} is a teacher of F{given.formation} on its own env; the F{c} "
+                f"partner {path} is a teacher of F{trained.formation} on its own env; the F{c} "
                 f"partner must be a teacher of F{c} trained on this teacher's env"
             )
-        actors[c], ids[f"teacher{c}"] = actor, artifact.identity()
+        if c in paths:
+            raise ConfigError(f"two partners of F{c}: {paths[c]} and {path}; pass one")
+        paths[c], actors[c], ids[f"teacher{c}"] = path, actor, artifact.identity()
+    others = [c for c in config.env.formations if c != config.formation]
+    if sorted(actors) != sorted(others):
+        raise ConfigError(
+            f"division='central' needs a partner teacher for each formation {others} (the "
+            f"agents the central rule puts there); got {sorted(actors)}: pass --partner DIR "
+            "for each"
+        )
 
-    def partner(env: FMAEnv, pattern: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        action = actions_by_pattern(actors, env.observe_team(pattern)[0], pattern)
-        return action, pattern == config.formation
+    def partner(h: torch.Tensor, pattern: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return actions_by_pattern(actors, h, pattern), pattern == config.formation
 
     return partner, ids
-
-
-def _formation_of(path: str | Path) -> int:
-    return TeacherConfig.from_dict(read_artifact(path, stage=STAGE, kind="actor").config).formation
 
 
 def training_starts(config: TeacherConfig) -> StatePool | None:
