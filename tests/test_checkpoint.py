@@ -1,5 +1,6 @@
 """Checkpoints: exact round trips, bit-identical resumption, atomic writes, refusal, no pickle."""
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -22,6 +23,7 @@ from iamappo.common.checkpoint import (
     save_checkpoint,
     unflatten_state,
 )
+from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigMismatchError, TrainingError
 from iamappo.common.run import Run
 from iamappo.common.runlog import read_csv
@@ -446,3 +448,25 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_result(tmp_path: Path) 
     assert read_csv(tmp_path / "cut" / "metrics.csv") == read_csv(
         tmp_path / "whole" / "metrics.csv"
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Grown(ConfigBase):
+    """A stage config that gained ``added`` after a run was checkpointed without it."""
+
+    lr: float = 1.0
+    added: int = 0
+
+
+def test_a_config_that_gained_a_field_resumes_at_its_default(tmp_path: Path) -> None:
+    _, whole = _count(tmp_path / "whole")
+    with pytest.raises(TrainingError):
+        _count(tmp_path / "cut", fail_at=4, meta={"config": {"lr": 1.0}})  # written before
+    with pytest.raises(ConfigMismatchError, match=r"config\.added: saved 0, current 3"):
+        _count(tmp_path / "cut", resume=True, meta={"config": _Grown(added=3)})
+    with pytest.raises(ConfigMismatchError, match=r"config\.lr: saved 1\.0, current 2\.0"):
+        _count(tmp_path / "cut", resume=True, meta={"config": _Grown(lr=2.0)})
+    run, resumed = _count(tmp_path / "cut", resume=True, meta={"config": _Grown()})
+    assert run.step == 5 and torch.equal(resumed, whole)
+    _, saved, _ = load_checkpoint(latest_checkpoint(tmp_path / "cut"))
+    assert saved["run"] == {"config": {"lr": 1.0, "added": 0}}  # saved as its dict

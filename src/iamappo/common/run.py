@@ -10,12 +10,14 @@ A stage builds its learner, then::
             metrics = ...one iteration or epoch...
             run.advance(metrics, state=learner.tree)   # log, progress, save when due
 
-``meta`` is the JSON-able description of everything the run's result depends on (configs,
-upstream identities, digests of collected data); resuming compares it with the checkpoint's
-and refuses, with a :class:`~iamappo.common.errors.ConfigMismatchError` listing every
-difference, when they differ. A directory that already holds a run or a finished artifact is
-refused unless ``resume``; a finished artifact without a checkpoint is refused even then (a
-resume would start from scratch and replace it).
+``meta`` describes everything the run's result depends on (configs, upstream identities,
+digests of collected data): JSON-able values, or config objects (saved as their dicts).
+Resuming compares it with the checkpoint's and refuses, with a
+:class:`~iamappo.common.errors.ConfigMismatchError` listing every difference, when they differ.
+A config object is compared as the checkpoint's config read back by its own class, so a field
+added to the class since the checkpoint was written counts as its default. A directory that
+already holds a run or a finished artifact is refused unless ``resume``; a finished artifact
+without a checkpoint is refused even then (a resume would start from scratch and replace it).
 
 A run takes the directory's lock (:mod:`iamappo.common.lock`) before it looks at what is there,
 and keeps it until the process exits, so the stage can still write its artifact after the run;
@@ -24,6 +26,7 @@ another process that wants to write the directory meanwhile is refused with a Lo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 from collections.abc import Callable, Mapping, Sequence
@@ -41,7 +44,8 @@ from iamappo.common.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from iamappo.common.errors import TrainingError
+from iamappo.common.config import ConfigBase
+from iamappo.common.errors import ConfigError, TrainingError
 from iamappo.common.lock import hold
 from iamappo.common.runlog import RunLog
 
@@ -71,7 +75,8 @@ class Run:
         keep_checkpoints: int = 3,
     ) -> None:
         self.out = Path(out_dir)
-        self.meta = dict(meta)
+        self.meta = {k: v.to_dict() if isinstance(v, ConfigBase) else v for k, v in meta.items()}
+        self._schemas = {k: type(v) for k, v in meta.items() if isinstance(v, ConfigBase)}
         self.total = total
         self.every, self.keep = checkpoint_every, keep_checkpoints
         checkpoint = self.check_start(self.out, resume)
@@ -82,9 +87,19 @@ class Run:
         self.last_saved = checkpoint
         if checkpoint is not None:
             tree, saved, self.step = load_checkpoint(checkpoint)
-            check_compatible(saved["run"], self.meta, what="run configuration")
+            check_compatible(self._read_back(saved["run"]), self.meta, what="run configuration")
             self.restored = tree
         self._columns, self._progress, self._desc, self._unit = columns, progress, desc, unit
+
+    def _read_back(self, saved: dict[str, Any]) -> dict[str, Any]:
+        """``saved`` with each config of :attr:`meta` read back by its class (defaults filled);
+        one its class refuses is left as saved, to be listed as a difference."""
+        out = dict(saved)
+        for key, schema in self._schemas.items():
+            if isinstance(out.get(key), dict):
+                with contextlib.suppress(ConfigError):
+                    out[key] = schema.from_dict(out[key]).to_dict()
+        return out
 
     @staticmethod
     def check_start(out_dir: str | Path, resume: bool) -> Path | None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -430,7 +430,7 @@ def train(
     config: MAPPOConfig,
     task: Task,
     run_dir: str | Path,
-    run_meta: dict[str, Any],
+    run_meta: Mapping[str, Any],
     resume: bool = False,
     progress: bool = True,
     init_actor: dict[str, torch.Tensor] | None = None,
@@ -442,8 +442,8 @@ def train(
     and :data:`UPDATE_COLUMNS`), through :class:`~iamappo.common.run.Run`.
 
     Args:
-        run_meta: JSON-able description of the run (configs, stage, upstream identities); a
-            resumed run must match it.
+        run_meta: description of the run (configs, stage, upstream identities), as
+            :class:`~iamappo.common.run.Run` takes it; a resumed run must match it.
         resume: continue from the newest checkpoint in ``run_dir`` (bit-identical on CPU);
             without it a directory that holds a run is refused (TrainingError).
         init_actor: actor weights to start from (fine-tuning); ignored when resuming.

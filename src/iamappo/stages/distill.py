@@ -423,8 +423,8 @@ def train(
     obs, target = (torch.cat(x) for x in zip(*(m.contents() for m in replay.values()), strict=True))
     run_meta = {
         "stage": STAGE,
-        "config": config.to_dict(),
-        "env": teachers.env.to_dict(),
+        "config": config,
+        "env": teachers.env,
         "upstream": teachers.upstream(),
         "replay_sha256": tensor_digest(obs, target),
     }

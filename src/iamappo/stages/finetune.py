@@ -131,8 +131,8 @@ def train(
     upstream = {"distill": student_artifact.identity(), **extra}
     meta = {
         "stage": STAGE,
-        "config": config.to_dict(),
-        "env": env_config.to_dict(),
+        "config": config,
+        "env": env_config,
         "upstream": upstream,
     }
     learner = train_mappo(

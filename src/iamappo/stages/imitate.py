@@ -236,8 +236,8 @@ def train(
     )
     run_meta = {
         "stage": STAGE,
-        "config": config.to_dict(),
-        "env": env_config.to_dict(),
+        "config": config,
+        "env": env_config,
         "upstream": {"distill": student_record.identity()},
         "data_sha256": tensor_digest(
             demos.h, demos.z, demos.neighbours, heldout.h, heldout.z, heldout.neighbours

@@ -139,7 +139,7 @@ def train(
         starts=training_starts(config),
         partner=partner,
     )
-    meta = {"stage": STAGE, "config": config.to_dict(), "upstream": upstream}
+    meta = {"stage": STAGE, "config": config, "upstream": upstream}
     learner = train_mappo(
         config.env, config.mappo, task, out, run_meta=meta, resume=resume, progress=progress
     )
