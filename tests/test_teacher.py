@@ -162,15 +162,15 @@ def test_partners_are_checked_before_any_training(tmp_path: Path) -> None:
         teacher.train(_central_f8(), tmp_path / "a", progress=False)
     with pytest.raises(ConfigError, match="division='fixed' pins every agent"):
         teacher.train(TINY.replace(formation=8), tmp_path / "b", progress=False, partners=[f4])
-    with pytest.raises(ConfigError, match="two partners of F4"):
+    with pytest.raises(CheckpointError, match="two teachers of F4"):
         teacher.train(_central_f8(), tmp_path / "c", progress=False, partners=[f4, f4])
     f8 = teacher.train(TINY.replace(formation=8), tmp_path / "teacher8", progress=False)
-    with pytest.raises(ConfigError, match="is a teacher of F8"):
+    with pytest.raises(CheckpointError, match="is a teacher of F8, given as the teacher of F4"):
         teacher.train(_central_f8(), tmp_path / "d", progress=False, partners={4: f8})
     other_env = teacher.train(
         TINY.replace(env={"episode_length": 9}), tmp_path / "t4b", progress=False
     )
-    with pytest.raises(ConfigError, match="trained on this teacher's env"):
+    with pytest.raises(ConfigError, match="trained on another env"):
         teacher.train(_central_f8(), tmp_path / "e", progress=False, partners=[other_env])
     with pytest.raises(ConfigError, match=r"TeacherConfig\.division='mixed'"):
         TeacherConfig(division="mixed")

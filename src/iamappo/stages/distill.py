@@ -21,7 +21,7 @@ teacher's action. See docs/distillation.md.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -52,14 +52,11 @@ from iamappo.hierarchy.rollout import (
 )
 from iamappo.hierarchy.rules import fixed_rule, make_rule
 from iamappo.stages import teacher
-from iamappo.stages.teacher import TeacherConfig
+from iamappo.stages.teacher import TeacherDirs
 
 STAGE = "distill"
 BAR = 0.9
 """The student's mean R must be at least 90 % of its teacher's: R_s >= R_c / BAR (R <= 0)."""
-
-TeacherDirs = Mapping[int, str | Path] | Sequence[str | Path]
-"""Teacher run directories, by formation size c or as a list (each artifact records its c)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,27 +218,11 @@ def load_teachers(teacher_dirs: TeacherDirs, device: str = "cpu") -> Teachers:
     key, two teachers of one formation, teachers trained on different env configs, a formation
     of ``env.formations`` without a teacher.
     """
-    items = (
-        [(int(c), Path(d)) for c, d in teacher_dirs.items()]
-        if isinstance(teacher_dirs, Mapping)
-        else [(None, Path(d)) for d in teacher_dirs]
-    )
-    if not items:
+    if not teacher_dirs:
         raise CheckpointError("no teachers given: pass one teacher run directory per formation")
-    loaded: dict[int, tuple[Artifact, GaussianActor, TeacherConfig]] = {}
-    for key, path in items:
-        actor, artifact = teacher.load(path, device=device)
-        config = TeacherConfig.from_dict(artifact.config)
-        c = config.formation
-        if key is not None and key != c:
-            raise CheckpointError(f"{path} is a teacher of F{c}, given as the teacher of F{key}")
-        if c in loaded:
-            raise CheckpointError(
-                f"two teachers of F{c}: {loaded[c][0].path} and {path}; pass one per formation"
-            )
-        loaded[c] = (artifact, actor, config)
-    (first, _, base), *others = loaded.values()
-    for artifact, _, config in others:
+    loaded = teacher.load_each(teacher_dirs, device)
+    (_, first, base), *others = loaded.values()
+    for _, artifact, config in others:
         if config.env != base.env:
             fields = [
                 f.name
@@ -262,8 +243,8 @@ def load_teachers(teacher_dirs: TeacherDirs, device: str = "cpu") -> Teachers:
     order = base.env.formations
     return Teachers(
         env=base.env,
-        actors={c: loaded[c][1] for c in order},
-        ids={c: loaded[c][0].identity() for c in order},
+        actors={c: loaded[c][0] for c in order},
+        ids={c: loaded[c][1].identity() for c in order},
         device=device,
     )
 

@@ -57,6 +57,9 @@ POOL_EPISODES = 256
 POOL_SEED = 1_000_003
 """Added to the teacher's seed for the pool's episodes: never a training or evaluation seed."""
 
+TeacherDirs = Mapping[int, str | Path] | Sequence[str | Path]
+"""Teacher run directories, by formation size c or as a list (each record gives its c)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class TeacherConfig(ConfigBase):
@@ -110,7 +113,7 @@ def train(
     out_dir: str | Path,
     resume: bool = False,
     progress: bool = True,
-    partners: Mapping[int, str | Path] | Sequence[str | Path] | None = None,
+    partners: TeacherDirs | None = None,
 ) -> Path:
     """Train teacher pi^c; write its artifact (``artifact.json`` + ``weights.safetensors``).
 
@@ -156,37 +159,29 @@ def train(
     return out
 
 
-def _partner(
-    config: TeacherConfig, given: Mapping[int, str | Path] | Sequence[str | Path]
-) -> tuple[PartnerFn, dict[str, dict[str, Any]]]:
+def _partner(config: TeacherConfig, given: TeacherDirs) -> tuple[PartnerFn, dict[str, Any]]:
     """The partner policy of a ``division="central"`` teacher (every agent outside its
     formation by the teacher of the pattern it holds) and the partners' identities."""
-    items = given.items() if isinstance(given, Mapping) else ((None, path) for path in given)
-    actors, ids, paths = {}, {}, {}
-    for key, path in items:
-        actor, artifact = load(path, config.mappo.device)
-        trained = TeacherConfig.from_dict(artifact.config)
-        c = trained.formation if key is None else key
-        if trained.formation != c or trained.env != config.env:
+    loaded = load_each(given, config.mappo.device)
+    for c, (_, artifact, trained) in loaded.items():
+        if trained.env != config.env:
             raise ConfigError(
-                f"partner {path} is a teacher of F{trained.formation} on its own env; the F{c} "
-                f"partner must be a teacher of F{c} trained on this teacher's env"
+                f"partner {artifact.path} was trained on another env; the F{c} partner must be "
+                f"a teacher of F{c} trained on this teacher's env"
             )
-        if c in paths:
-            raise ConfigError(f"two partners of F{c}: {paths[c]} and {path}; pass one")
-        paths[c], actors[c], ids[f"teacher{c}"] = path, actor, artifact.identity()
     others = [c for c in config.env.formations if c != config.formation]
-    if sorted(actors) != sorted(others):
+    if sorted(loaded) != sorted(others):
         raise ConfigError(
             f"division='central' needs a partner teacher for each formation {others} (the "
-            f"agents the central rule puts there); got {sorted(actors)}: pass --partner DIR "
+            f"agents the central rule puts there); got {sorted(loaded)}: pass --partner DIR "
             "for each"
         )
+    actors = {c: actor for c, (actor, _, _) in loaded.items()}
 
     def partner(h: torch.Tensor, pattern: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return actions_by_pattern(actors, h, pattern), pattern == config.formation
 
-    return partner, ids
+    return partner, {f"teacher{c}": artifact.identity() for c, (_, artifact, _) in loaded.items()}
 
 
 def training_starts(config: TeacherConfig) -> StatePool | None:
@@ -226,6 +221,34 @@ def load(run_dir: str | Path, device: str = "cpu") -> tuple[GaussianActor, Artif
             f"its own env, the record has the network {spec}; train the stage again"
         )
     return actor, artifact
+
+
+def load_each(
+    dirs: TeacherDirs, device: str = "cpu"
+) -> dict[int, tuple[GaussianActor, Artifact, TeacherConfig]]:
+    """Each teacher of ``dirs`` by its formation: (actor, record, config), in the given order.
+
+    Raises CheckpointError as :func:`load`, and, with the directories named, for a teacher
+    recorded under another formation than its key or two teachers of one formation.
+    """
+    items = (
+        [(int(c), Path(d)) for c, d in dirs.items()]
+        if isinstance(dirs, Mapping)
+        else [(None, Path(d)) for d in dirs]
+    )
+    loaded: dict[int, tuple[GaussianActor, Artifact, TeacherConfig]] = {}
+    for key, path in items:
+        actor, artifact = load(path, device=device)
+        config = TeacherConfig.from_dict(artifact.config)
+        c = config.formation
+        if key is not None and key != c:
+            raise CheckpointError(f"{path} is a teacher of F{c}, given as the teacher of F{key}")
+        if c in loaded:
+            raise CheckpointError(
+                f"two teachers of F{c}: {loaded[c][1].path} and {path}; pass one per formation"
+            )
+        loaded[c] = (actor, artifact, config)
+    return loaded
 
 
 def evaluate(
