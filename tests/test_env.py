@@ -432,3 +432,22 @@ def test_finer_is_each_agents_share_of_the_R_f_its_F4_team_would_have() -> None:
     assert float(finer[0].sum()) == 0.0 and float(finer[1].sum()) < -0.3  # each team a square
     four = env.step(torch.zeros(2, 8, 2), torch.full((2, 8), 4))
     assert torch.equal(four.reward.finer, torch.zeros(2, 8))
+
+
+def test_group_spread_is_one_on_the_template_and_zero_for_a_point() -> None:
+    """A point is within phi_f of the F4 template (R_f = 0) but has spread 0; the templates
+    themselves have spread 1, and a group doubled in size has spread 2."""
+    from iamappo.env.core import group_spread
+    from iamappo.env.geometry import regular_polygon
+
+    config = FMAConfig()
+    env = FMAEnv(config, num_envs=3, seed=1)
+    octagon, square = regular_polygon(8, 0.9), regular_polygon(4, 0.7)
+    apart = torch.cat([square - torch.tensor([3.0, 0.0]), 2 * square + torch.tensor([3.0, 0.0])])
+    env.state.p = torch.stack([octagon, apart, torch.zeros(8, 2) + torch.tensor([1.0, -2.0])])
+    spread = group_spread(config, env.tables, env.state.p)  # groups: F8, then the F4 teams
+    torch.testing.assert_close(spread[0, 0], torch.tensor(1.0))
+    torch.testing.assert_close(spread[1, 1:], torch.tensor([1.0, 2.0]))
+    torch.testing.assert_close(spread[2], torch.zeros(3))
+    four = env.step(torch.zeros(3, 8, 2), torch.full((3, 8), 4))
+    assert float(four.reward.term("R_f")[2]) == 0.0  # the point: a formed F4 by R_f

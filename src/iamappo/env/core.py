@@ -410,6 +410,21 @@ def group_geometry(
     return present, torch.cat(centres, dim=1), torch.cat(errors, dim=1), gid
 
 
+def group_spread(config: FMAConfig, tables: Tables, p: torch.Tensor) -> torch.Tensor:
+    """``[B, G]`` spread of every group at positions ``p [B, N, 2]``, in the group order of
+    :func:`group_geometry`: its members' mean distance from the group's centre over its
+    template's circumradius, 1 on the template and 0 for a point.
+
+    R_f does not see it: a point is within phi_f of a template no larger than phi_f.
+    """
+    out = []
+    for members, radius in zip(tables.members, config.template_radii, strict=True):
+        pos = p[:, members]  # [B, G_k, c_k, 2]
+        offset = pos - pos.mean(dim=-2, keepdim=True)
+        out.append(torch.linalg.vector_norm(offset, dim=-1).mean(-1) / radius)
+    return torch.cat(out, dim=1)
+
+
 def rewards_and_events(
     config: FMAConfig,
     tables: Tables,

@@ -1,0 +1,87 @@
+"""Are the groups formations, or points? The spread of each group the agents hold.
+
+R_f charges a group only beyond phi_f of its template: with phi_f = 0.75 m, a group collapsed
+to a point is 0.9 - 0.75 = 0.15 m over in F8 and within phi_f in F4 (0.7 m), so R_f = 0 and
+"well-formed" (every group within phi_f) count a point as an F4. This measures what R_f does not:
+per method, on the same seeded episodes, each held group's spread (its members' mean distance
+from the group's centre over its template's circumradius: 1 on the template, 0 for a point),
+its mean by formation, the share of held group-steps collapsed (spread < 0.5), and the share of
+steps that are well-formed (R_f = 0) with some held group collapsed. With ``--teachers``, also
+each teacher and the scripted controller held in the teacher's formation.
+
+    python benchmarks/group_spread.py --run runs/paper --episodes 200 --seed 777 --teachers
+"""
+
+from __future__ import annotations
+
+import torch
+from policies_args import policies_of, policies_parser
+
+from iamappo.env import FMAConfig, FMAEnv
+from iamappo.env.core import Tables, group_geometry, group_spread
+from iamappo.evaluation.methods import METHODS, build
+from iamappo.hierarchy.rollout import Episode, actor_policy, heuristic_policy, rollout
+from iamappo.hierarchy.rules import fixed_rule
+from iamappo.stages import teacher
+
+COLLAPSED = 0.5
+"""A group whose spread is under this share of its template's circumradius is collapsed."""
+
+
+def spread_figures(config: FMAConfig, tables: Tables, episode: Episode) -> dict[str, float]:
+    """The figures of the module's docstring for one recorded ``episode``."""
+    counts = [m.shape[0] for m in tables.members]
+    sizes = torch.cat([torch.full((g,), c) for g, c in zip(counts, config.formations, strict=True)])
+    by_size: dict[int, list[torch.Tensor]] = {c: [] for c in config.formations}
+    collapsed_steps, held_all, collapsed_all = [], [], []
+    for t, state in enumerate(episode.states[1:]):
+        kidx = tables.pattern_index(episode.pattern[t])
+        present = group_geometry(tables, state.p, kidx)[0]  # [B, G]
+        spread = group_spread(config, tables, state.p)
+        for c in config.formations:
+            by_size[c].append(spread[present & (sizes == c)])
+        collapsed = present & (spread < COLLAPSED)
+        held_all.append(present.sum())
+        collapsed_all.append(collapsed.sum())
+        collapsed_steps.append(collapsed.any(-1) & (episode.reward_of("R_f")[t] == 0))
+    out = {
+        f"F{c}": float(torch.cat(v).mean()) if sum(x.numel() for x in v) else float("nan")
+        for c, v in by_size.items()
+    }
+    out["collapsed"] = float(sum(collapsed_all) / sum(held_all))
+    out["ok_collapsed"] = float(torch.stack(collapsed_steps).float().mean())
+    out["ok"] = float((episode.reward_of("R_f") == 0).float().mean())
+    return out
+
+
+def main() -> None:
+    parser = policies_parser(__doc__.splitlines()[0], episodes=200, seed=777)
+    parser.add_argument("--methods", nargs="+", default=list(METHODS))
+    parser.add_argument(
+        "--teachers", action="store_true", help="add each teacher of --run in its F_c"
+    )
+    args = parser.parse_args()
+    if args.teachers and args.run is None:
+        parser.error("--teachers reads the run's teacher stages: give --run RUN")
+    artifacts, config = policies_of(args)
+    rows = [(name, *build(name, artifacts)) for name in args.methods]
+    if args.teachers:
+        for c in config.formations:
+            actor = teacher.load(args.run / f"teacher{c}")[0]
+            rows.append((f"teacher F{c} in F{c}", fixed_rule(c), actor_policy(actor)))
+            rows.append((f"scripted in F{c}", fixed_rule(c), heuristic_policy))
+    print(f"{args.episodes} episodes, seed {args.seed}; spread 1 = on the template, 0 = a point\n")
+    heads = " | ".join(f"spread in F{c}" for c in config.formations)
+    print(f"| method | {heads} | group-steps collapsed | R_f = 0 | R_f = 0 with a point |")
+    print("|---|" + "---:|" * (len(config.formations) + 3))
+    for name, rule, policy in rows:
+        env = FMAEnv(config, num_envs=args.episodes, seed=args.seed)
+        m = spread_figures(config, env.tables, rollout(env, policy, rule, args.seed, record=True))
+        cells = " | ".join(f"{m[f'F{c}']:.2f}" for c in config.formations)
+        print(
+            f"| {name} | {cells} | {m['collapsed']:.0%} | {m['ok']:.0%} | {m['ok_collapsed']:.0%} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
