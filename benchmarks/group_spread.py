@@ -14,6 +14,8 @@ each teacher and the scripted controller held in the teacher's formation.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from policies_args import policies_of, policies_parser
 
@@ -51,6 +53,7 @@ def spread_figures(config: FMAConfig, tables: Tables, episode: Episode) -> dict[
     out["collapsed"] = float(sum(collapsed_all) / sum(held_all))
     out["ok_collapsed"] = float(torch.stack(collapsed_steps).float().mean())
     out["ok"] = float((episode.reward_of("R_f") == 0).float().mean())
+    out["R"] = float(episode.return_of("R").mean())
     return out
 
 
@@ -72,14 +75,17 @@ def main() -> None:
             rows.append((f"scripted in F{c}", fixed_rule(c), heuristic_policy))
     print(f"{args.episodes} episodes, seed {args.seed}; spread 1 = on the template, 0 = a point\n")
     heads = " | ".join(f"spread in F{c}" for c in config.formations)
-    print(f"| method | {heads} | group-steps collapsed | R_f = 0 | R_f = 0 with a point |")
-    print("|---|" + "---:|" * (len(config.formations) + 3))
+    print(f"| method | R | {heads} | group-steps collapsed | R_f = 0 | R_f = 0 with a point |")
+    print("|---|" + "---:|" * (len(config.formations) + 4))
     for name, rule, policy in rows:
         env = FMAEnv(config, num_envs=args.episodes, seed=args.seed)
         m = spread_figures(config, env.tables, rollout(env, policy, rule, args.seed, record=True))
-        cells = " | ".join(f"{m[f'F{c}']:.2f}" for c in config.formations)
+        cells = " | ".join(
+            "—" if math.isnan(m[f"F{c}"]) else f"{m[f'F{c}']:.2f}" for c in config.formations
+        )
         print(
-            f"| {name} | {cells} | {m['collapsed']:.0%} | {m['ok']:.0%} | {m['ok_collapsed']:.0%} |"
+            f"| {name} | {m['R']:,.1f} | {cells} | {m['collapsed']:.0%} | {m['ok']:.0%} | "
+            f"{m['ok_collapsed']:.0%} |"
         )
 
 
