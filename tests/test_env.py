@@ -451,3 +451,26 @@ def test_group_spread_is_one_on_the_template_and_zero_for_a_point() -> None:
     torch.testing.assert_close(spread[2], torch.zeros(3))
     four = env.step(torch.zeros(3, 8, 2), torch.full((3, 8), 4))
     assert float(four.reward.term("R_f")[2]) == 0.0  # the point: a formed F4 by R_f
+
+
+def test_shape_is_each_agents_share_of_its_groups_untolerated_formation_error() -> None:
+    """``RewardTerms.shape`` (reward ``R+shape``): -k_f d_HD of i's group over its choosers,
+    so a point group pays its template's circumradius where R_f charges nothing in F4."""
+    from iamappo.env.geometry import regular_polygon
+
+    config = FMAConfig()
+    env = FMAEnv(config, num_envs=2, seed=1)
+    square = regular_polygon(4, 0.7)
+    point = torch.zeros(4, 2) + torch.tensor([-3.0, 0.0])
+    env.state.p = torch.stack(
+        [
+            torch.cat([square + torch.tensor([3.0, 0.0]), point]),
+            regular_polygon(8, 0.9),
+        ]
+    )
+    result = env.step(torch.zeros(2, 8, 2), torch.tensor([[4] * 8, [8] * 8]))
+    shape = result.reward.shape
+    assert float(result.reward.term("R_f")[0]) == 0.0  # the square and the point: both "formed"
+    torch.testing.assert_close(shape[0, :4], torch.zeros(4), atol=1e-6, rtol=0)
+    torch.testing.assert_close(shape[0, 4:], torch.full((4,), -config.k_f * 0.7 / 4))
+    torch.testing.assert_close(shape[1], torch.zeros(8), atol=1e-6, rtol=0)

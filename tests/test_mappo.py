@@ -102,6 +102,12 @@ def test_rewards_are_named_shares_of_the_terms() -> None:
     split = env.step(torch.zeros(3, 8, 2), torch.full((3, 8), 4)).reward  # two F4 groups apart
     assert bool((split.alternative < 0).all())
     torch.testing.assert_close(REWARDS["R+R_at"](split).sum(-1), split.total + split.alternative)
+    for step in (terms, split):
+        shaped = REWARDS["R+shape"](step)
+        torch.testing.assert_close(shaped, REWARDS["R"](step) + step.shape)
+        both = REWARDS["R+split"](step) + step.shape
+        torch.testing.assert_close(REWARDS["R+split+shape"](step), both)
+        assert bool((step.shape < 0).all())  # no jittered group sits exactly on its template
 
 
 def test_any_callable_can_pick_the_patterns(tmp_path: Path) -> None:

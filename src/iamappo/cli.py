@@ -32,7 +32,7 @@ PRESET_NAMES = ("smoke", "quick", "paper")
 """``iamappo.pipeline.presets.PRESETS``, fastest first."""
 FORMATIONS = (8, 4)
 """The formation sizes of the default task (``FMAConfig.formations``)."""
-REWARDS = ("R", "R+split", "R+R_at", "R_f", "R_a", "R_e")
+REWARDS = ("R", "R+split", "R+shape", "R+split+shape", "R+R_at", "R_f", "R_a", "R_e")
 """What a teacher may maximise (``iamappo.mappo.trainer.REWARDS``)."""
 RULES = ("ce", "il")
 """The frozen division rules of fine-tuning (``FinetuneConfig.rule``)."""
@@ -742,7 +742,9 @@ def _teacher_args(p: argparse.ArgumentParser) -> None:
         "--reward",
         choices=REWARDS,
         help="the paper's R; R+split, R plus the R_f each agent's F4 team would have while "
-        "in F8; R+R_at, R plus the pull of the groups' centres together; or one term alone "
+        "in F8; R+shape, R plus its group's formation error without the tolerance phi_f (a "
+        "point pays); R+split+shape, both; R+R_at, R plus the pull of the groups' centres "
+        "together; or one term alone "
         "to check it is learnable by itself (default: R, or the --config file's)",
     )
     p.add_argument(

@@ -120,6 +120,8 @@ class RewardTerms:
     agent: torch.Tensor  # [B, N, len(TERMS)] each agent's share of the TERMS; sums to them
     finer: torch.Tensor  # [B, N] sum over formations c smaller than i's: 1/c of the R_f of
     #                      i's group of c on these positions (split readiness, reward R+split)
+    shape: torch.Tensor  # [B, N] i's share of -k_f d_HD of its group: R_f without the
+    #                      tolerance phi_f, which a point meets in F4 (reward R+shape)
 
     def term(self, name: str) -> torch.Tensor:
         """The term ``name`` of :data:`TERMS` for the whole swarm, ``[B]``."""
@@ -462,6 +464,7 @@ def rewards_and_events(
     # shares: a group's R_f split equally among the agents that chose it, R_at equally
     choosers = torch.zeros_like(group_f).scatter_add_(1, gid, torch.ones_like(radius))
     agent_f = (group_f / choosers.clamp_min(1.0)).gather(1, gid)
+    agent_shape = (-config.k_f * error * present / choosers.clamp_min(1.0)).gather(1, gid)
     agent_e = -config.k_e * hit.to(radius.dtype)
     agent_at = (r_at / radius.shape[-1]).unsqueeze(-1).expand_as(radius)
     # split readiness: R_f of i's groups in the formations smaller than the one it holds
@@ -478,6 +481,7 @@ def rewards_and_events(
         alternative=r_at,
         agent=torch.stack([agent_f, agent_a, agent_e, agent_at], dim=-1),  # TERMS order
         finer=finer,
+        shape=agent_shape,
     )
     events = Events(
         collisions=collisions,

@@ -112,6 +112,17 @@ def split_ready_reward(terms: RewardTerms) -> torch.Tensor:
     return terms.paper_share() + terms.finer
 
 
+def shaped_reward(base: RewardFn) -> RewardFn:
+    """``base`` plus :attr:`RewardTerms.shape`, each agent's share of its group's formation
+    error without the tolerance phi_f: a group collapsed to a point pays its template's
+    circumradius, where R_f charges it 0.15 m in F8 and nothing in F4."""
+
+    def reward(terms: RewardTerms) -> torch.Tensor:
+        return base(terms) + terms.shape
+
+    return reward
+
+
 def attracted_reward(w_at: float = 1.0) -> RewardFn:
     """Each agent's share ``[B, N]`` of R(t) + w_at R_at (eq. vf): the pull of the groups'
     centres together, alternative training's reward (and a teacher's shaping at w_at = 1)."""
@@ -125,11 +136,14 @@ def attracted_reward(w_at: float = 1.0) -> RewardFn:
 REWARDS: dict[str, RewardFn] = {
     "R": total_reward,
     "R+split": split_ready_reward,
+    "R+shape": shaped_reward(total_reward),
+    "R+split+shape": shaped_reward(split_ready_reward),
     "R+R_at": attracted_reward(),
     **{name: term_reward(name) for name in ("R_f", "R_a", "R_e")},
 }
-"""Rewards a run can optimise by name: the paper's R, R with split readiness or with R_at (a
-teacher's shaping, docs/assumptions.md), or one of R's terms alone (ablations)."""
+"""Rewards a run can optimise by name: the paper's R, R with split readiness, with the
+tolerance-free formation error (shape) or with R_at (a teacher's shaping, docs/assumptions.md),
+or one of R's terms alone (ablations)."""
 
 
 @dataclasses.dataclass
