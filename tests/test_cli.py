@@ -94,7 +94,12 @@ def test_top_level_help_lists_the_commands_and_ends_with_three_examples(capsys) 
         ("reproduce", ["{smoke,quick,paper}", "(default: quick)", "(default: 0)"]),
         (
             "teacher",
-            ["--formation {8,4}", "{R,R+split,R+shape,R+split+shape,R+R_at,R_f,R_a,R_e}", "(default: R", "(default: cpu"],
+            [
+                "--formation {8,4}",
+                "{R,R+split,R+shape,R+split+shape,R+R_at,R_f,R_a,R_e}",
+                "(default: R",
+                "(default: cpu",
+            ],
         ),
         ("finetune", ["--rule {ce,il} --distill DIR", "(default: cpu"]),
         ("render", ["(default: split)", "(default: 0)"]),
