@@ -158,13 +158,18 @@ def _observe(config, p, v, p_e, v_e, pattern):
     }
 
 
-def _group_penalty(config, p, members) -> tuple[tuple[float, float], float]:
-    """(centre, R_f) of the group ``members``: -k_f (Hausdorff error to F_c - phi_f)+."""
+def _group_error(config, p, members) -> tuple[tuple[float, float], float]:
+    """(centre, Hausdorff error to F_c of the members' offsets from it) of group ``members``."""
     cx = sum(p[j][0] for j in members) / len(members)
     cy = sum(p[j][1] for j in members) / len(members)
     shape = [(p[j][0] - cx, p[j][1] - cy) for j in members]
-    err = _hausdorff(shape, _template(config, len(members)))
-    return (cx, cy), -config.k_f * max(err - config.phi_f, 0.0)
+    return (cx, cy), _hausdorff(shape, _template(config, len(members)))
+
+
+def _group_penalty(config, p, members) -> tuple[tuple[float, float], float]:
+    """(centre, R_f) of the group ``members``: -k_f (Hausdorff error to F_c - phi_f)+."""
+    centre, err = _group_error(config, p, members)
+    return centre, -config.k_f * max(err - config.phi_f, 0.0)
 
 
 def _rewards(config, p, p_e, pattern, near=None):
@@ -222,6 +227,16 @@ def _finer(config, p, pattern) -> list[float]:
     return shares
 
 
+def _shape(config, p, pattern) -> list[float]:
+    """Per agent: -k_f times its group's Hausdorff error to F_c, with no tolerance, split
+    evenly among the agents that chose the group (the shaping term ``rewards.shape``)."""
+    chosen = [frozenset(_team(config, i, pattern[i])) for i in range(len(p))]
+    shares = []
+    for g in chosen:
+        shares.append(-config.k_f * _group_error(config, p, sorted(g))[1] / chosen.count(g))
+    return shares
+
+
 def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> dict:
     """The spec's step, env by env; every entry is a nested list with the env axis first."""
     s = {f.name: getattr(state, f.name).tolist() for f in dataclasses.fields(state)}
@@ -271,6 +286,7 @@ def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> 
         put("rewards.total", total)
         put("rewards.agent", shares)
         put("rewards.finer", _finer(config, p, pattern[b]))
+        put("rewards.shape", _shape(config, p, pattern[b]))
         for key, value in zip(
             ("collisions", "disconnections", "out_of_area", "switches"), events, strict=True
         ):
