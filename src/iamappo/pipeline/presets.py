@@ -229,8 +229,8 @@ PRESETS: dict[str, Preset] = {
     "quick": _preset(
         "quick",
         env=_TASK,
-        teacher8=MAPPOConfig(total_env_steps=250_000, inputs="relative"),
-        teacher4=MAPPOConfig(total_env_steps=450_000),
+        teacher8=MAPPOConfig(total_env_steps=200_000, inputs="relative"),
+        teacher4=MAPPOConfig(total_env_steps=300_000),
         distill=DistillConfig(
             episodes_per_teacher=96,
             capacity=115_200,
@@ -242,7 +242,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(episodes=128, epochs=20),
         finetune_mappo={"total_env_steps": 200_000},
         episodes=300,
-        seconds=_seconds(120, 125, 66, 29, 100, 100, 36, 17),
+        seconds=_seconds(125, 120, 72, 27, 75, 70, 60, 20),
     ),
     "smoke": _preset(
         "smoke",
