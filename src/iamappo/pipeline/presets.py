@@ -229,8 +229,8 @@ PRESETS: dict[str, Preset] = {
     "quick": _preset(
         "quick",
         env=_TASK,
-        teacher8=MAPPOConfig(total_env_steps=200_000, inputs="relative"),
-        teacher4=MAPPOConfig(total_env_steps=300_000),
+        teacher8=MAPPOConfig(total_env_steps=450_000, inputs="relative"),
+        teacher4=MAPPOConfig(total_env_steps=450_000),
         distill=DistillConfig(
             episodes_per_teacher=96,
             capacity=115_200,
@@ -242,7 +242,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(episodes=128, epochs=20),
         finetune_mappo={"total_env_steps": 200_000},
         episodes=300,
-        seconds=_seconds(125, 120, 72, 27, 75, 70, 60, 20),
+        seconds=_seconds(143, 171, 64, 22, 74, 80, 31, 18),
     ),
     "smoke": _preset(
         "smoke",
