@@ -46,10 +46,8 @@ def spread_figures(config: FMAConfig, tables: Tables, episode: Episode) -> dict[
         held_all.append(present.sum())
         collapsed_all.append(collapsed.sum())
         collapsed_steps.append(collapsed.any(-1) & (episode.reward_of("R_f")[t] == 0))
-    out = {
-        f"F{c}": float(torch.cat(v).mean()) if sum(x.numel() for x in v) else float("nan")
-        for c, v in by_size.items()
-    }
+    held = {c: torch.cat(v) for c, v in by_size.items()}
+    out = {f"F{c}": float(v.mean()) if v.numel() else math.nan for c, v in held.items()}
     out["collapsed"] = float(sum(collapsed_all) / sum(held_all))
     out["ok_collapsed"] = float(torch.stack(collapsed_steps).float().mean())
     out["ok"] = float((episode.reward_of("R_f") == 0).float().mean())

@@ -463,8 +463,9 @@ def rewards_and_events(
     r_at = -(pairwise_distance(centre) * pair).sum((-1, -2))
     # shares: a group's R_f split equally among the agents that chose it, R_at equally
     choosers = torch.zeros_like(group_f).scatter_add_(1, gid, torch.ones_like(radius))
-    agent_f = (group_f / choosers.clamp_min(1.0)).gather(1, gid)
-    agent_shape = (-config.k_f * error * present / choosers.clamp_min(1.0)).gather(1, gid)
+    choosers = choosers.clamp_min(1.0)
+    agent_f = (group_f / choosers).gather(1, gid)
+    agent_shape = (-config.k_f * error * present / choosers).gather(1, gid)
     agent_e = -config.k_e * hit.to(radius.dtype)
     agent_at = (r_at / radius.shape[-1]).unsqueeze(-1).expand_as(radius)
     # split readiness: R_f of i's groups in the formations smaller than the one it holds
