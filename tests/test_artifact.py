@@ -82,6 +82,7 @@ def test_round_trip_is_exact(saved: Path) -> None:
         "act_dim": 2,
         "hidden_sizes": [8, 4],
         "inputs": "raw",
+        "id_dim": 0,
     }
     assert record.network == actor.spec()
 

@@ -166,6 +166,20 @@ def test_observe_team_reshapes_for_a_chosen_pattern() -> None:
     torch.testing.assert_close(team[:, 0, first_slot], env.obs.local[:, 0, first_slot])
 
 
+def test_agent_id_appends_each_agents_one_hot_to_h_i_and_nothing_else() -> None:
+    plain, ided = FMAEnv(num_envs=3, seed=0), FMAEnv(FMAConfig(agent_id=True), num_envs=3, seed=0)
+    assert ided.config.team_obs_dim == plain.config.team_obs_dim + 8 == 42
+    eye = torch.eye(8).expand(3, 8, 8)
+    for pattern in (plain.state.pattern, torch.full((3, 8), 4), torch.tensor([[8, 4] * 4] * 3)):
+        (h, mask), (h_id, mask_id) = plain.observe_team(pattern), ided.observe_team(pattern)
+        assert torch.equal(h_id[..., :34], h) and torch.equal(mask_id, mask)
+        assert torch.equal(h_id[..., 34:], eye)
+    action = torch.rand(3, 8, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    a, b = plain.step(action), ided.step(action)
+    assert torch.equal(b.obs.team[..., 34:], eye) and torch.equal(b.obs.local, a.obs.local)
+    assert torch.equal(b.reward.total, a.reward.total)  # the task itself is unchanged
+
+
 def test_heuristic_beats_random_actions_by_a_wide_margin() -> None:
     env = FMAEnv(num_envs=16, seed=0)
     scripted = rollout(env, heuristic_policy, central_rule, seed=0).return_of("R").mean()

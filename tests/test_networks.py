@@ -100,3 +100,46 @@ def test_the_statistics_are_fitted_on_what_the_networks_see() -> None:
     want_state = centred_state(rollout.state).flatten(0, 1).double().mean(0)
     assert torch.allclose(learner.actor.obs_norm.mean, want_obs, atol=1e-5)
     assert torch.allclose(learner.critic.state_norm.mean, want_state, atol=1e-5)
+
+
+def test_relative_obs_passes_the_identity_through() -> None:
+    own = [1.0, 2.0, 0.1, 0.2, 4.0, -1.0]
+    filled = [1.5, 2.5, -0.3, 0.4]
+    ident = [0.0, 1.0, 0.0, 0.0]  # agent 1 of 4: four floats, the width of a slot
+    obs = torch.tensor([own + filled + ident])
+    want = [1.0, 2.0, 0.1, 0.2, 3.0, -3.0, 0.5, 0.5, -0.3, 0.4, *ident]
+    assert torch.allclose(relative_obs(obs, id_dim=4), torch.tensor([want]))
+
+
+def test_agent_identity_lets_a_shared_actor_split_a_point() -> None:
+    # a group gathered into one point: without identity every member sees the same h'_i, so a
+    # shared deterministic actor moves them as one; with it, they can part
+    for agent_id in (False, True):
+        config = FMAConfig(agent_id=agent_id)
+        env = FMAEnv(config, num_envs=2, seed=0)
+        env.reset(0)
+        env.state.p[:] = torch.tensor([0.5, -0.3])
+        env.state.v.zero_()
+        env.obs = core.observe(config, env.tables, env.state)
+        torch.manual_seed(0)
+        actor = GaussianActor(config.team_obs_dim, 2, (8,), 0.0, "relative", id_dim=config.id_dim)
+        torch.nn.init.normal_(actor.mean.net[-1].weight)  # a head far from its 0.01 init
+        with torch.no_grad():
+            action = actor(env.observe_team(env.state.pattern)[0])  # [B, N, 2]
+        spread = (action - action[:, :1]).abs().amax()
+        assert (spread > 1e-2) == agent_id, agent_id
+
+
+def test_an_actor_spec_records_its_identity_width() -> None:
+    config = FMAConfig(agent_id=True)
+    actor = GaussianActor(config.team_obs_dim, 2, (8,), 0.0, "relative", id_dim=config.id_dim)
+    spec = actor.spec()
+    assert spec["id_dim"] == 8 and spec["obs_dim"] == 42
+    copy = GaussianActor.from_spec(spec, actor.state_dict())
+    obs = torch.randn(3, 42)
+    assert copy.id_dim == 8 and torch.equal(copy(obs), actor(obs))
+    old = {k: v for k, v in GaussianActor(34, 2, (8,), 0.0).spec().items() if k != "id_dim"}
+    assert GaussianActor.from_spec(old).id_dim == 0  # a record from before the field
+    for bad in (-1, 42, 2.0, True):
+        with pytest.raises(ValueError, match="id_dim"):
+            GaussianActor.from_spec({**spec, "id_dim": bad})

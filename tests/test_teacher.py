@@ -38,7 +38,7 @@ def test_teacher_artifact_round_trips_and_evaluates(inputs: str, tmp_path: Path)
     assert record.stage == "teacher" and record.kind == "actor" and record.upstream == {}
     assert record.config["formation"] == 4 and record.env == TINY.env.to_dict()
     assert TeacherConfig.from_dict(record.config) == config
-    want = {"obs_dim": 34, "act_dim": 2, "hidden_sizes": [8], "inputs": inputs}
+    want = {"obs_dim": 34, "act_dim": 2, "hidden_sizes": [8], "inputs": inputs, "id_dim": 0}
     assert record.network == actor.spec() == want
     results = teacher.evaluate(out, episodes=5, seed=0)
     assert set(results) == {"teacher", "scripted", "random"}

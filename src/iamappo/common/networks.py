@@ -8,6 +8,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from iamappo.common.config import is_int
+
 
 class RunningMeanStd(nn.Module):
     """Running mean and variance (float64 buffers) of a stream of ``[..., *shape]`` batches.
@@ -54,15 +56,18 @@ OWN_DIM, SLOT_DIM = 6, 4
 ``[p_i, v_i, p_e]`` then slots ``(p_j, v_j)``, an empty slot all zeros."""
 
 
-def relative_obs(obs: torch.Tensor) -> torch.Tensor:
-    """``obs [..., 6 + 4 S]`` with ``p_e`` and every filled slot's ``p_j`` replaced by their offset
-    from ``p_i``: ``[p_i, v_i, p_e - p_i, (p_j - p_i, v_j), ...]``. Empty slots stay zero."""
-    own, slots = obs[..., :OWN_DIM], obs[..., OWN_DIM:].unflatten(-1, (-1, SLOT_DIM))
+def relative_obs(obs: torch.Tensor, id_dim: int = 0) -> torch.Tensor:
+    """``obs [..., 6 + 4 S + id_dim]`` with ``p_e`` and every filled slot's ``p_j`` replaced by
+    their offset from ``p_i``: ``[p_i, v_i, p_e - p_i, (p_j - p_i, v_j), ..., id]``. Empty slots
+    stay zero; the last ``id_dim`` floats (the agent's identity, ``FMAConfig.agent_id``) pass
+    through."""
+    body, ident = obs[..., : obs.shape[-1] - id_dim], obs[..., obs.shape[-1] - id_dim :]
+    own, slots = body[..., :OWN_DIM], body[..., OWN_DIM:].unflatten(-1, (-1, SLOT_DIM))
     p_i = own[..., None, 0:2]  # [..., 1, 2]
     filled = slots.ne(0).any(-1, keepdim=True)
     offsets = torch.where(filled, slots[..., 0:2] - p_i, 0.0)
     slots = torch.cat([offsets, slots[..., 2:]], -1).flatten(-2)
-    return torch.cat([own[..., 0:4], own[..., 4:6] - own[..., 0:2], slots], -1)
+    return torch.cat([own[..., 0:4], own[..., 4:6] - own[..., 0:2], slots, ident], -1)
 
 
 def centred_state(state: torch.Tensor) -> torch.Tensor:
@@ -104,6 +109,8 @@ class GaussianActor(nn.Module):
     first if ``inputs="relative"`` (:data:`INPUTS`), normalised by the running statistics
     ``obs_norm`` (updated by the trainer between iterations, frozen within one). Actions are
     sampled unclipped (the env clips them); log-probabilities are of the unclipped sample.
+    ``id_dim``: the observation's last floats that are the agent's identity, not positions
+    (``FMAConfig.id_dim``).
     """
 
     def __init__(
@@ -113,17 +120,20 @@ class GaussianActor(nn.Module):
         hidden: Sequence[int],
         init_log_std: float,
         inputs: str = "raw",
+        id_dim: int = 0,
     ) -> None:
         super().__init__()
         check_inputs(inputs)
-        self.inputs = inputs
+        if not 0 <= id_dim < obs_dim:
+            raise ValueError(f"id_dim={id_dim}: must be >= 0 and below obs_dim={obs_dim}")
+        self.inputs, self.id_dim = inputs, id_dim
         self.obs_norm = RunningMeanStd((obs_dim,))
         self.mean = MLP(obs_dim, hidden, act_dim, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """What ``obs_norm`` sees: ``obs`` itself, or :func:`relative_obs` of it."""
-        return relative_obs(obs) if self.inputs == "relative" else obs
+        return relative_obs(obs, self.id_dim) if self.inputs == "relative" else obs
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.mean(self.obs_norm.normalize(self.features(obs)))
@@ -147,7 +157,7 @@ class GaussianActor(nn.Module):
 
     def spec(self) -> dict[str, Any]:
         """What rebuilds the network (JSON-able): ``{"obs_dim", "act_dim", "hidden_sizes",
-        "inputs"}``.
+        "inputs", "id_dim"}``.
 
         The std's initial value is not part of it: the learned ``log_std`` is in the state.
         """
@@ -157,6 +167,7 @@ class GaussianActor(nn.Module):
             "act_dim": linears[-1].out_features,
             "hidden_sizes": [m.out_features for m in linears[:-1]],
             "inputs": self.inputs,
+            "id_dim": self.id_dim,
         }
 
     @classmethod
@@ -165,15 +176,25 @@ class GaussianActor(nn.Module):
     ) -> GaussianActor:
         """The actor :meth:`spec` describes, with ``state`` (a state dict) loaded if given.
 
-        A spec without ``inputs`` (written before it existed) is ``raw``. Raises ValueError if
-        ``spec`` is malformed or ``state`` does not fit the network.
+        A spec without ``inputs`` or ``id_dim`` (written before they existed) is ``raw`` with no
+        identity. Raises ValueError if ``spec`` is malformed or ``state`` does not fit the
+        network.
         """
         check_spec(spec, ints=("obs_dim", "act_dim"), lists=("hidden_sizes",))
-        inputs = spec.get("inputs", "raw")
+        inputs, id_dim = spec.get("inputs", "raw"), spec.get("id_dim", 0)
         if inputs not in INPUTS:
             raise ValueError(f"network {dict(spec)}: inputs={inputs!r} is not one of {INPUTS}")
+        if not is_int(id_dim) or not 0 <= id_dim < spec["obs_dim"]:
+            raise ValueError(
+                f"network {dict(spec)}: id_dim={id_dim!r} must be an int from 0 to obs_dim - 1"
+            )
         actor = cls(
-            spec["obs_dim"], spec["act_dim"], spec["hidden_sizes"], init_log_std=0.0, inputs=inputs
+            spec["obs_dim"],
+            spec["act_dim"],
+            spec["hidden_sizes"],
+            init_log_std=0.0,
+            inputs=inputs,
+            id_dim=id_dim,
         )
         if state is not None:
             load_state(actor, state, spec)

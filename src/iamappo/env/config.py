@@ -58,6 +58,12 @@ class FMAConfig(ConfigBase):
     for every agent (see docs/assumptions.md, "teammate slots"). Only the layout changes:
     the slots hold the same teammates. The presets use ``nested``; ``index`` stays the default
     so that a record written before this field existed loads as what it was."""
+    agent_id: bool = False
+    """Whether pi_s's observation h'_i ends with the one-hot of the agent's index i over the N
+    agents (on-policy MAPPO's ``use_agent_id``). Agents that share pi_s and observe the same,
+    as the members of a group gathered into one point do, can then act differently. A labelled
+    variant (docs/assumptions.md, "agent identity"): the paper's h'_i has none, and pi_f's
+    o_i never does."""
     comm_range: float = 2.0
     """delta_com (m): j is a neighbour of i iff ||p_i - p_j|| < comm_range."""
     target_radius: float = 8.0
@@ -165,10 +171,16 @@ class FMAConfig(ConfigBase):
 
     @property
     def team_obs_dim(self) -> int:
-        """h'_i = [o_i^-, (p_j, v_j) for each teammate], zero-padded to ``max_teammates`` slots."""
+        """h'_i = [o_i^-, (p_j, v_j) for each teammate], zero-padded to ``max_teammates`` slots,
+        then :attr:`id_dim` floats."""
         from iamappo.env.core import SLOT_DIM
 
-        return self.own_obs_dim + SLOT_DIM * self.max_teammates
+        return self.own_obs_dim + SLOT_DIM * self.max_teammates + self.id_dim
+
+    @property
+    def id_dim(self) -> int:
+        """The floats of h'_i's agent identity: N with :attr:`agent_id`, else 0."""
+        return self.num_agents if self.agent_id else 0
 
     @property
     def state_dim(self) -> int:

@@ -130,7 +130,7 @@ class FMAEnv:
         )
 
     def observe_team(self, pattern: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """pi_s's input h'_i ``[B, N, OWN_DIM + SLOT_DIM S]`` and its slot mask ``[B, N, S]``
+        """pi_s's input h'_i ``[B, N, team_obs_dim]`` and its slot mask ``[B, N, S]``
         if agents chose ``pattern [B, N]``.
 
         Division rules decide the pattern after observing; this reshapes the current
@@ -143,7 +143,7 @@ class FMAEnv:
         pv = torch.cat([self.state.p, self.state.v], dim=-1)
         kidx = self.tables.pattern_index(pattern.long())
         slots, mask, _ = core.team_slots(self.tables, kidx, pv, self.obs.neighbours)
-        return torch.cat([self.obs.own, slots.flatten(2)], dim=-1), mask
+        return core.team_obs(self.tables, self.obs.own, slots), mask
 
     def render(self, env_index: int = 0) -> np.ndarray:
         """An RGB frame ``[H, W, 3]`` uint8 of env ``env_index``."""

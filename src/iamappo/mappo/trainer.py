@@ -176,12 +176,14 @@ class Rollout:
 class MAPPO:
     """Everything that learns: actor, critic, their optimisers, the value normaliser, the RNGs."""
 
-    def __init__(self, obs_dim: int, state_dim: int, num_agents: int, config: MAPPOConfig) -> None:
+    def __init__(
+        self, obs_dim: int, state_dim: int, num_agents: int, config: MAPPOConfig, id_dim: int = 0
+    ) -> None:
         self.config = config
         dev = torch.device(config.device)
         torch.manual_seed(config.seed)
         self.actor = GaussianActor(
-            obs_dim, 2, config.hidden_sizes, config.init_log_std, config.inputs
+            obs_dim, 2, config.hidden_sizes, config.init_log_std, config.inputs, id_dim
         ).to(dev)
         self.actor.log_std.requires_grad_(config.learn_std)
         heads = num_agents if config.credit == "agent" else 1
@@ -475,7 +477,13 @@ def train(
         env_config.episode_length, (config.num_envs,), generator=env.generator, device=env.device
     )
     partial = env.state.t > 0
-    learner = MAPPO(env_config.team_obs_dim, env_config.state_dim, env_config.num_agents, config)
+    learner = MAPPO(
+        env_config.team_obs_dim,
+        env_config.state_dim,
+        env_config.num_agents,
+        config,
+        env_config.id_dim,
+    )
     total = config.num_iterations
     run = Run(
         run_dir,

@@ -488,7 +488,12 @@ def _new_student(
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         student = GaussianActor(
-            teachers.env.team_obs_dim, 2, hidden, init_log_std=0.0, inputs=inputs
+            teachers.env.team_obs_dim,
+            2,
+            hidden,
+            init_log_std=0.0,
+            inputs=inputs,
+            id_dim=teachers.env.id_dim,
         )
     student = student.to(teachers.device)
     with torch.no_grad():
