@@ -7,7 +7,9 @@ per method, on the same seeded episodes, each held group's spread (its members' 
 from the group's centre over its template's circumradius: 1 on the template, 0 for a point),
 its mean by formation, the share of held group-steps collapsed (spread < 0.5), and the share of
 steps that are well-formed (R_f = 0) with some held group collapsed. With ``--teachers``, also
-each teacher and the scripted controller held in the teacher's formation.
+each teacher and the scripted controller held in the teacher's formation. ``iamappo evaluate``
+reports the pooled figures for every method (``group_spread``, ``collapsed_share``,
+``formation_ok_collapsed``); this adds the spread by formation and the teachers.
 
     python benchmarks/group_spread.py --run runs/paper --episodes 200 --seed 777 --teachers
 """
@@ -20,14 +22,11 @@ import torch
 from policies_args import policies_of, policies_parser
 
 from iamappo.env import FMAConfig, FMAEnv
-from iamappo.env.core import Tables, group_geometry, group_spread
+from iamappo.env.core import COLLAPSED, Tables, group_geometry, group_spread
 from iamappo.evaluation.methods import METHODS, build
 from iamappo.hierarchy.rollout import Episode, actor_policy, heuristic_policy, rollout
 from iamappo.hierarchy.rules import fixed_rule
 from iamappo.stages import teacher
-
-COLLAPSED = 0.5
-"""A group whose spread is under this share of its template's circumradius is collapsed."""
 
 
 def spread_figures(config: FMAConfig, tables: Tables, episode: Episode) -> dict[str, float]:

@@ -13,16 +13,24 @@ pytest.importorskip("rliable")
 
 from iamappo.common.artifact import write_artifact
 from iamappo.env.config import FMAConfig
+from iamappo.evaluation import aggregate as aggregate_module
 from iamappo.evaluation.aggregate import (
     Cell,
     aggregate,
     aggregate_cell,
+    aggregate_markdown,
     bars,
     find_cells,
     probability_of_improvement,
     validate_aggregate,
 )
-from iamappo.evaluation.evaluate import EvaluationResult, MethodResult, write
+from iamappo.evaluation.evaluate import (
+    GROUP_FIELDS,
+    EvaluationResult,
+    MethodResult,
+    validate_metrics,
+    write,
+)
 from iamappo.evaluation.methods import METHODS
 from iamappo.hierarchy import comm
 
@@ -50,9 +58,11 @@ def evaluation(seed: int, distill: dict) -> EvaluationResult:
         events = torch.full((episodes, 4), float(seed), dtype=torch.float64)
         kb = {"IL": 4.0, "IA": 4.5, "LF": 11.0}.get(name, 14.6) * comm.BITS_PER_KB
         bits = comm.Bits(torch.zeros(episodes, dtype=torch.float64), torch.full((episodes,), kb))
-        shares = torch.full((episodes, 3), 0.5, dtype=torch.float64)
+        shares = torch.full((episodes, 4), 0.5, dtype=torch.float64)
+        # 20 held group-steps per episode, spread 0.1 (seed + 1) each, 10 of them collapsed
+        groups = torch.tensor([[20.0, 2.0 * (seed + 1), 10.0]] * episodes, dtype=torch.float64)
         results[name] = MethodResult(
-            METHODS[name], returns, events, bits, ENV.episode_length, 0.1, shares
+            METHODS[name], returns, events, bits, ENV.episode_length, 0.1, shares, groups
         )
     artifacts = {"distill": distill, "imitate": None, "finetune_ce": None, "finetune_il": None}
     return EvaluationResult(episodes, 12345 + seed, ENV, artifacts, results, {})
@@ -103,6 +113,37 @@ def test_iqm_and_mean_are_those_of_the_per_seed_values(sweep_dir: Path) -> None:
         assert min(R[method]) <= row["iqm_ci95"][0] and row["iqm_ci95"][1] <= max(R[method])
     assert out["per_seed"]["CE"] == {str(s): R["CE"][s] for s in SEEDS}
     assert out["methods"]["IL"]["comm_overall_kB"]["iqm"] == pytest.approx(4.0)
+
+
+def test_the_group_figures_are_aggregated_where_every_seed_has_them(
+    sweep_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (cell,) = find_cells(sweep_dir)
+    out = aggregate_cell(cell, reps=300)
+    spread = out["methods"]["IA"]["group_spread"]  # 0.1 .. 0.5 over seeds 0..4
+    assert spread["iqm"] == pytest.approx(0.3) and spread["mean"] == pytest.approx(0.3)
+    assert out["methods"]["IA"]["collapsed_share"]["iqm"] == pytest.approx(0.5)
+    read = aggregate_module._current_metrics
+
+    def version_3_on_seed_4(run: Path) -> dict:
+        doc = read(run)
+        if run.name == "seed-4":  # evaluated before the group figures existed
+            doc = {**doc, "version": 3}
+            doc["methods"] = {
+                n: {k: v for k, v in m.items() if k not in GROUP_FIELDS}
+                for n, m in doc["methods"].items()
+            }
+            validate_metrics(doc)
+        return doc
+
+    monkeypatch.setattr(aggregate_module, "_current_metrics", version_3_on_seed_4)
+    out = aggregate_cell(cell, reps=300)
+    assert out["seeds"] == SEEDS and "group_spread" not in out["methods"]["IA"]
+    doc = {"schema": "iamappo-aggregate", "version": 2, "eval_mode": "", "reps": 300}
+    validate_aggregate({**doc, "bootstrap_seed": 0, "cells": {"default": out}})
+    text = aggregate_markdown({**doc, "bootstrap_seed": 0, "cells": {"default": out}}, {})
+    ia = next(row for row in text.splitlines() if row.startswith("| IA | ") and "[" in row)
+    assert ia.split(" | ").count("—") == 2  # R_f = 0 with a point, group spread
 
 
 def test_the_probability_of_improvement_is_rliables_and_the_hand_count(sweep_dir: Path) -> None:

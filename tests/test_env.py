@@ -451,7 +451,7 @@ def test_finer_is_each_agents_share_of_the_R_f_its_F4_team_would_have() -> None:
 def test_group_spread_is_one_on_the_template_and_zero_for_a_point() -> None:
     """A point is within phi_f of the F4 template (R_f = 0) but has spread 0; the templates
     themselves have spread 1, and a group doubled in size has spread 2."""
-    from iamappo.env.core import group_spread
+    from iamappo.env.core import COLLAPSED, GROUP_FIGURES, group_spread, held_groups
     from iamappo.env.geometry import regular_polygon
 
     config = FMAConfig()
@@ -465,6 +465,12 @@ def test_group_spread_is_one_on_the_template_and_zero_for_a_point() -> None:
     torch.testing.assert_close(spread[2], torch.zeros(3))
     four = env.step(torch.zeros(3, 8, 2), torch.full((3, 8), 4))
     assert float(four.reward.term("R_f")[2]) == 0.0  # the point: a formed F4 by R_f
+    # held_groups counts only the groups R_f charges: F8 on env 0, both F4 on env 1, and on
+    # env 2 agent 0 in F8 (the F8 group) beside agents 1..7 in F4 (both F4 teams)
+    pattern = torch.tensor([[8] * 8, [4] * 8, [8] + [4] * 7])
+    held = held_groups(config, env.tables, env.state.p, pattern)  # held, spread sum, collapsed
+    torch.testing.assert_close(held, torch.tensor([[1.0, 1.0, 0.0], [2.0, 3.0, 0.0], [3, 0, 3]]))
+    assert GROUP_FIGURES == ("held", "spread", "collapsed") and COLLAPSED == 0.5
 
 
 def test_shape_is_each_agents_share_of_its_groups_untolerated_formation_error() -> None:

@@ -114,14 +114,22 @@ def test_ci95_on_a_hand_computed_case() -> None:
     returns[:, 0] = torch.tensor([-10.0, -20.0, -30.0, -40.0])
     zero = torch.zeros(4, dtype=torch.float64)
     returns[:, 4] = torch.tensor([-6.0, 0.0, -3.0, -3.0])  # R_at
-    # per episode: R_f = 0 on these shares of its 10 steps, split on, mixed on
-    shares = torch.tensor([[1.0, 0.3, 0.1], [0.5, 0.0, 0.0], [0.8, 0.2, 0.2], [0.7, 0.1, 0.0]])
+    # per episode: R_f = 0 on these shares of its 10 steps, split on, mixed on, R_f = 0 with a
+    # collapsed group on
+    shares = torch.tensor(
+        [[1.0, 0.3, 0.1, 0.5], [0.5, 0.0, 0.0, 0.5], [0.8, 0.2, 0.2, 0.0], [0.7, 0.1, 0.0, 0.2]]
+    )
+    # per episode: groups held over its 10 steps, their summed spread, how many collapsed
+    groups = torch.tensor([[13.0, 6.5, 7.0], [10.0, 9.0, 1.0], [12.0, 0.0, 12.0], [10.0, 6.5, 0.0]])
     bits = comm.Bits(zero, zero)
-    result = MethodResult(METHODS["CE"], returns, torch.zeros(4, 4), bits, 10, 0.5, shares)
+    result = MethodResult(METHODS["CE"], returns, torch.zeros(4, 4), bits, 10, 0.5, shares, groups)
     m = result.metrics()
     assert (m["formation_ok"], m["split_share"], m["mixed_share"]) == pytest.approx(
         (0.75, 0.15, 0.075)
     )
+    assert m["formation_ok_collapsed"] == pytest.approx(0.3)
+    # pooled over the 45 group-steps, not averaged per episode
+    assert (m["group_spread"], m["collapsed_share"]) == pytest.approx((22 / 45, 20 / 45))
     # 12 of R_at over 3 + 0 + 2 + 1 = 6 split steps
     assert m["R_at_per_split_step"] == pytest.approx(-12 / 6)
     assert m["R_at"] == pytest.approx(10 * m["split_share"] * m["R_at_per_split_step"])

@@ -439,6 +439,27 @@ def group_spread(config: FMAConfig, tables: Tables, p: torch.Tensor) -> torch.Te
     return torch.cat(out, dim=1)
 
 
+COLLAPSED = 0.5
+"""A group whose spread (:func:`group_spread`) is under this is *collapsed*: its members are
+nearer their centre than half the template's circumradius."""
+
+GROUP_FIGURES = ("held", "spread", "collapsed")
+"""The order of :func:`held_groups`' last axis."""
+
+
+def held_groups(
+    config: FMAConfig, tables: Tables, p: torch.Tensor, pattern: torch.Tensor
+) -> torch.Tensor:
+    """``[B, 3]`` per env, of the groups held under ``pattern [B, N]`` at ``p [B, N, 2]``
+    (those R_f charges): how many, their summed :func:`group_spread`, how many are collapsed
+    (:data:`GROUP_FIGURES`)."""
+    present = group_geometry(tables, p, tables.pattern_index(pattern))[0]  # [B, G]
+    spread = group_spread(config, tables, p)
+    held = present.to(p.dtype)
+    collapsed = (present & (spread < COLLAPSED)).to(p.dtype)
+    return torch.stack([held.sum(-1), (spread * held).sum(-1), collapsed.sum(-1)], -1)
+
+
 def rewards_and_events(
     config: FMAConfig,
     tables: Tables,

@@ -16,7 +16,7 @@ of CE's or LF's bits and Y the decentralised method's). Evaluation mode: the see
 (``metrics.json`` ``actions``: the mean action, or sampled), the same for every seed of a cell.
 The bootstrap is seeded, so an aggregate is reproducible.
 
-Writes ``aggregate.json`` (schema ``iamappo-aggregate`` version 1, :func:`validate_aggregate`;
+Writes ``aggregate.json`` (schema ``iamappo-aggregate`` version 2, :func:`validate_aggregate`;
 documented in docs/evaluation.md), ``aggregate.md`` and PNGs (Fig. 3 with CIs over seeds,
 learning curves as median and IQR bands over seeds).
 """
@@ -40,7 +40,7 @@ from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.files import write_atomic
 from iamappo.common.runlog import read_csv
 from iamappo.env.core import EVENTS, TERMS
-from iamappo.evaluation.evaluate import read_metrics
+from iamappo.evaluation.evaluate import GROUP_FIELDS, read_metrics
 from iamappo.evaluation.methods import METHODS, PAPER_METHODS
 from iamappo.evaluation.plots import smooth
 from iamappo.evaluation.report import ACTION_WORDS, PAIR_CLAIMS, RAN_WORST, r_at_trend
@@ -64,7 +64,8 @@ METRICS = (
     "split_share",
     "R_at_per_split_step",
 )
-"""The per-method metrics aggregated over seeds."""
+"""The per-method metrics aggregated over seeds; also :data:`GROUP_FIELDS` (the held groups'
+spread) where every seed's ``metrics.json`` has them."""
 CURVES = {
     "teacher8": ("episode/R",),
     "teacher4": ("episode/R",),
@@ -265,12 +266,14 @@ def _aggregate_cell(cell: Cell, boot: _Bootstrap) -> dict[str, Any]:
             "; evaluate every seed the same way"
         )
     names = [n for n in METHODS if all(n in d["methods"] for d in docs.values())]
+    rows = [d["methods"][n] for d in docs.values() for n in names]
+    metrics = METRICS + tuple(g for g in GROUP_FIELDS if all(g in row for row in rows))
 
     def scores(name: str, metric: str) -> np.ndarray:
         return np.array([[docs[s]["methods"][name][metric]] for s in seeds], dtype=np.float64)
 
     methods = {
-        n: boot.iqm_and_mean(np.hstack([scores(n, m) for m in METRICS]), METRICS) for n in names
+        n: boot.iqm_and_mean(np.hstack([scores(n, m) for m in metrics]), metrics) for n in names
     }
     per_seed = {n: {str(s): docs[s]["methods"][n]["R_per_episode"] for s in seeds} for n in names}
     r = {n: scores(n, "R_per_episode") for n in names}
@@ -468,7 +471,8 @@ def validate_aggregate(doc: Any) -> None:
         expect(len(cell["seeds"]) >= 2, f"{at}.seeds", "must list at least 2 seeds")
         for method, metrics in cell["methods"].items():
             expect(method in METHODS, f"{at}.methods.{method}", "is not a method")
-            for metric in METRICS:
+            present = [g for g in GROUP_FIELDS if g in metrics]
+            for metric in (*METRICS, *present):
                 row = metrics.get(metric)
                 expect(isinstance(row, dict), f"{at}.methods.{method}.{metric}", "is missing")
                 for stat in ("iqm", "mean"):
@@ -594,9 +598,9 @@ def aggregate_markdown(doc: Mapping[str, Any], figures: Mapping[str, Sequence[Pa
         lines += [
             "",
             "| method | R/episode IQM [95 % CI] | mean [95 % CI] | collisions IQM "
-            "| out of area IQM | switches IQM | R_f = 0 IQM | split IQM | R_at per split step "
-            "IQM | kB/episode IQM |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| out of area IQM | switches IQM | R_f = 0 IQM | R_f = 0 with a point IQM "
+            "| group spread IQM | split IQM | R_at per split step IQM | kB/episode IQM |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for method, m in cell["methods"].items():
             r = m["R_per_episode"]
@@ -604,7 +608,12 @@ def aggregate_markdown(doc: Mapping[str, Any], figures: Mapping[str, Sequence[Pa
                 f"{r['iqm']:.1f} [{r['iqm_ci95'][0]:.1f}, {r['iqm_ci95'][1]:.1f}]",
                 f"{r['mean']:.1f} [{r['mean_ci95'][0]:.1f}, {r['mean_ci95'][1]:.1f}]",
                 *(f"{m[k]['iqm']:.2f}" for k in ("collisions", "out_of_area", "switches")),
-                *(f"{m[k]['iqm']:.0%}" for k in ("formation_ok", "split_share")),
+                f"{m['formation_ok']['iqm']:.0%}",
+                *(
+                    format(m[k]["iqm"], spec) if k in m else "—"
+                    for k, spec in (("formation_ok_collapsed", ".0%"), ("group_spread", ".2f"))
+                ),
+                f"{m['split_share']['iqm']:.0%}",
                 f"{m['R_at_per_split_step']['iqm']:.2f}",
                 f"{m['comm_overall_kB']['iqm']:.2f}",
             ]

@@ -6,7 +6,8 @@ method starts from the same E initial states. The env configuration is the stude
 ``env`` of the distill stage's record). Per method the per-episode returns, event counts and
 bits are kept (:class:`MethodResult`), and :meth:`MethodResult.metrics` reduces them to the
 fields of :data:`METRIC_FIELDS`. :func:`write` stores ``metrics.json`` (schema ``iamappo-metrics``,
-version 3, checked by :func:`validate_metrics`), ``metrics.csv`` and ``metrics.md``, and the
+version 4, checked by :func:`validate_metrics`; version 3, without the group figures, is still
+read), ``metrics.csv`` and ``metrics.md``, and the
 stage's ``artifact.json`` binding the evaluation's config (episodes, seed, methods) and the
 identities of the artifacts it ran to the sha256 of those files; the schema is documented in
 ``docs/evaluation.md``.
@@ -42,7 +43,9 @@ from iamappo.stages import distill
 
 STAGE = "evaluate"
 SCHEMA = "iamappo-metrics"
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
+READ_VERSIONS = (3, 4)
+"""The versions :func:`validate_metrics` reads: version 3 lacks :data:`GROUP_FIELDS`."""
 ARTIFACT_FIELDS = ("distill", "imitate", "finetune_ce", "finetune_il")
 FILES = ("metrics.json", "metrics.csv", "metrics.md")
 
@@ -63,6 +66,11 @@ METRIC_FIELDS: dict[str, str] = {
     "out_of_area": "agent-steps outside the target area per episode",
     "switches": "formation switches per episode",
     "formation_ok": "share of steps on which every group is within phi_f of its template (R_f = 0)",
+    "formation_ok_collapsed": "share of steps with R_f = 0 on which some held group is collapsed "
+    "(a point within phi_f of its template)",
+    "group_spread": "mean spread of the held groups (members' mean distance from their centre "
+    "over the template's circumradius: 1 on the template, 0 for a point)",
+    "collapsed_share": "share of held group-steps with spread < 0.5",
     "split_share": "share of steps on which some agent holds a pattern other than the largest",
     "mixed_share": "share of steps on which the agents do not all hold the same pattern",
     "R_at_per_split_step": "mean R_at on the split steps (R_at = 0 when united); R_at per "
@@ -74,8 +82,18 @@ METRIC_FIELDS: dict[str, str] = {
 }
 """Per-method numeric fields of ``metrics.json`` and ``metrics.csv``, with their meaning."""
 
-_NON_NEGATIVE = ("collisions", "disconnections", "out_of_area", "switches", "wall_time_s")
-_SHARES = ("formation_ok", "split_share", "mixed_share")
+_NON_NEGATIVE = (
+    "collisions",
+    "disconnections",
+    "out_of_area",
+    "switches",
+    "wall_time_s",
+    "group_spread",
+)
+_SHARES = ("formation_ok", "split_share", "mixed_share", "formation_ok_collapsed")
+GROUP_FIELDS = ("formation_ok_collapsed", "group_spread", "collapsed_share")
+"""The fields version 4 of ``metrics.json`` added: what R_f does not see, whether the held groups
+are shapes or points (docs/evaluation.md)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +106,8 @@ class MethodResult:
     communication: comm.Bits  # up, down: [E] float64 per-episode bits of the division rule
     steps: int  # T, steps per episode
     wall_time_s: float  # env construction and rollout
-    shares: torch.Tensor  # [E, 3] float64 per-episode shares of steps, named by _SHARES
+    shares: torch.Tensor  # [E, 4] float64 per-episode shares of steps, named by _SHARES
+    groups: torch.Tensor  # [E, 3] float64 per-episode sums, named by Episode.GROUP_NAMES
 
     def metrics(self) -> dict[str, float | str]:
         """The fields of :data:`TEXT_FIELDS` and :data:`METRIC_FIELDS` for this method."""
@@ -114,6 +133,9 @@ class MethodResult:
         split_steps = float((self.shares[:, _SHARES.index("split_share")] * self.steps).sum())
         r_at = float(self.returns[:, Episode.REWARD_NAMES.index("R_at")].sum())
         out["R_at_per_split_step"] = r_at / split_steps if split_steps > 0 else 0.0
+        held, spread, collapsed = self.groups.sum(0).tolist()
+        out["group_spread"] = spread / held
+        out["collapsed_share"] = collapsed / held
         out["comm_up_kB"] = float(kb.up.mean())
         out["comm_down_kB"] = float(kb.down.mean())
         out["comm_overall_kB"] = float(kb.total.mean())
@@ -149,13 +171,15 @@ class EvaluationResult:
 
 
 def step_shares(episode: Episode, env_config: FMAConfig) -> torch.Tensor:
-    """``[B, 3]``: per episode, the shares of steps with R_f = 0, with the swarm split (some
-    agent holds a pattern other than the largest formation) and with mixed patterns."""
+    """``[B, 4]``: per episode, the shares of steps with R_f = 0, with the swarm split (some
+    agent holds a pattern other than the largest formation), with mixed patterns, and with
+    R_f = 0 while some held group is collapsed."""
     ok = episode.reward_of("R_f") == 0  # [T, B]
     pattern = episode.pattern  # [T, B, N]
     split = (pattern != max(env_config.formations)).any(-1)
     mixed = pattern.amin(-1) != pattern.amax(-1)
-    return torch.stack([ok, split, mixed], -1).double().mean(0)
+    ok_collapsed = ok & (episode.groups_of("collapsed") > 0)
+    return torch.stack([ok, split, mixed, ok_collapsed], -1).double().mean(0)
 
 
 def measure(
@@ -183,6 +207,7 @@ def measure(
         steps=env_config.episode_length,
         wall_time_s=wall,
         shares=step_shares(episode, env_config).to("cpu", torch.float64),
+        groups=episode.groups.sum(0).to("cpu", torch.float64),
     )
 
 
@@ -289,7 +314,8 @@ def metrics_csv(doc: Mapping[str, Any]) -> str:
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(["method", *TEXT_FIELDS, *METRIC_FIELDS])
     for name, row in doc["methods"].items():
-        writer.writerow([name, *(row[k] for k in TEXT_FIELDS), *(row[k] for k in METRIC_FIELDS)])
+        values = [row.get(k, "") for k in METRIC_FIELDS]  # version 3 lacks GROUP_FIELDS
+        writer.writerow([name, *(row[k] for k in TEXT_FIELDS), *values])
     return buffer.getvalue()
 
 
@@ -321,7 +347,8 @@ def metrics_markdown(doc: Mapping[str, Any]) -> str:
 
 
 def validate_metrics(doc: Any) -> None:
-    """Check a loaded ``metrics.json`` against schema ``iamappo-metrics`` version 3.
+    """Check a loaded ``metrics.json`` against schema ``iamappo-metrics`` version 4 (or 3,
+    which lacks :data:`GROUP_FIELDS`).
 
     Raises ValueError naming the offending key (e.g. ``methods.CE.R_per_episode_ci95``) if a
     required key is missing, a value has the wrong type, a number is not finite, a CI half-width,
@@ -342,9 +369,10 @@ def validate_metrics(doc: Any) -> None:
         _expect(key in doc, key, "is missing")
     _expect(doc["schema"] == SCHEMA, "schema", f"is {doc['schema']!r}, expected {SCHEMA!r}")
     _expect(
-        doc["version"] == SCHEMA_VERSION and is_int(doc["version"]),
+        doc["version"] in READ_VERSIONS and is_int(doc["version"]),
         "version",
-        f"is {doc['version']!r}; this code reads version {SCHEMA_VERSION}",
+        f"is {doc['version']!r}; this code reads versions {list(READ_VERSIONS)} (evaluate the "
+        "run again: `iamappo evaluate`)",
     )
     _expect(is_int(doc["episodes"]) and doc["episodes"] >= 2, "episodes", "must be an int >= 2")
     _expect(is_int(doc["seed"]), "seed", "must be an int")
@@ -359,7 +387,7 @@ def validate_metrics(doc: Any) -> None:
     _expect(isinstance(methods, dict) and methods, "methods", "must be a non-empty object")
     for name, row in methods.items():
         _expect(name in METHODS, f"methods.{name}", f"is not a method; expected {list(METHODS)}")
-        _validate_method(name, row)
+        _validate_method(name, row, doc["version"])
     skipped = doc["skipped"]
     _expect(isinstance(skipped, dict), "skipped", "must be an object")
     for name, why in skipped.items():
@@ -380,13 +408,15 @@ def _validate_artifacts(artifacts: Any) -> None:
         _expect(isinstance(identity.get("files"), dict), f"{key}.files", "must be an object")
 
 
-def _validate_method(name: str, row: Any) -> None:
+def _validate_method(name: str, row: Any, version: int) -> None:
     prefix = f"methods.{name}"
     _expect(isinstance(row, dict), prefix, "must be an object")
     for key in TEXT_FIELDS:
         _expect(key in row, f"{prefix}.{key}", "is missing")
         _expect(isinstance(row[key], str), f"{prefix}.{key}", "must be a string")
     for key in METRIC_FIELDS:
+        if version < 4 and key in GROUP_FIELDS:
+            continue
         where = f"{prefix}.{key}"
         _expect(key in row, where, "is missing")
         value = row[key]
@@ -394,7 +424,7 @@ def _validate_method(name: str, row: Any) -> None:
         _expect(math.isfinite(value), where, f"is {value}: must be finite")
         if key.endswith("_ci95") or key.startswith("comm_") or key in _NON_NEGATIVE:
             _expect(value >= 0, where, f"is {value}: must be >= 0")
-        if key in _SHARES:
+        if key in _SHARES or key == "collapsed_share":
             _expect(0 <= value <= 1, where, f"is {value}: a share must be in [0, 1]")
 
 

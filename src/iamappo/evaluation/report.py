@@ -244,25 +244,29 @@ def communication_markdown(methods: Mapping[str, Summary]) -> str:
     return table_iii(rows)
 
 
-SHARES = ("formation_ok", "split_share")
-
-
 def methods_markdown(methods: Mapping[str, Summary]) -> str:
-    """Per-method R (± 95 % CI), terms and events per episode, the shares of steps well-formed
-    (R_f = 0) and split, and R_at per split step."""
+    """Per-method R (± 95 % CI), terms and events per episode, the share of steps well-formed
+    (R_f = 0) and how much of it has a collapsed group, the held groups' spread, the share of
+    steps split, and R_at per split step. An evaluation from before the group figures shows —
+    for them."""
     keys = (*TERMS, *EVENTS)
     head = (
         "| method | R per episode | R per step | "
         + " | ".join(keys)
-        + " | R_f = 0 | split | R_at per split step |"
+        + " | R_f = 0 | R_f = 0 with a point | group spread | split | R_at per split step |"
     )
-    lines = [head, "|---" * (6 + len(keys)) + "|"]
+    lines = [head, "|---" * (8 + len(keys)) + "|"]
     for name, m in methods.items():
         cells = [
             f"{m['R_per_episode']:.1f} ± {m['R_per_episode_ci95']:.1f}",
             f"{m['R_per_step']:.3f} ± {m['R_per_step_ci95']:.3f}",
             *(f"{m[k]:.1f}" for k in keys),
-            *(f"{m[k]:.0%}" for k in SHARES),
+            f"{m['formation_ok']:.0%}",
+            *(
+                format(m[k], spec) if k in m else "—"
+                for k, spec in (("formation_ok_collapsed", ".0%"), ("group_spread", ".2f"))
+            ),
+            f"{m['split_share']:.0%}",
             f"{m['R_at_per_split_step']:.2f}",
         ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
@@ -368,10 +372,14 @@ REPORT = """# IA-MAPPO reproduction — preset `{preset}`
 {methods}
 
 "R_f = 0": the share of steps on which every group is within φ_f of its template (the swarm is
-well-formed). "split": the share of steps on which some agent holds F4; R_at per episode is
-T · split · "R_at per split step". "Local" is the central rule at each agent's own estimate of
-β, with π_f's communication and no network: what imitation learning adds to π_f is IL's
-margin over it.
+well-formed). R_f does not see a group gathered into one point, within φ_f of a template no
+larger than φ_f (the F4): "R_f = 0 with a point" is the share of steps well-formed while some
+held group is collapsed (its spread under 0.5), and "group spread" is the held groups' mean
+spread, their members' mean distance from their centre over the template's circumradius (1 on
+the template, 0 for a point). "split": the share of steps on which some agent holds F4; R_at
+per episode is T · split · "R_at per split step". "Local" is the central rule at each agent's
+own estimate of β, with π_f's communication and no network: what imitation learning adds to π_f
+is IL's margin over it.
 
 ## Events (Fig. 4a)
 

@@ -11,7 +11,7 @@ import torch
 from iamappo.common.networks import GaussianActor
 from iamappo.common.stats import mean_ci95
 from iamappo.env.config import FMAConfig
-from iamappo.env.core import EVENTS, TERMS, FMAState
+from iamappo.env.core import EVENTS, GROUP_FIGURES, TERMS, FMAState, held_groups
 from iamappo.env.fma import FMAEnv
 from iamappo.env.heuristic import heuristic_action
 from iamappo.hierarchy import comm
@@ -30,6 +30,7 @@ class Episode:
     pattern: torch.Tensor  # [T, B, N] pattern each agent held in step t
     neighbour_count: torch.Tensor  # [T, B, N] |xi_i(t)| after step t
     bits: torch.Tensor  # [T, B, 2] float64 up-link, down-link bits of the division in step t
+    groups: torch.Tensor  # [T, B, len(GROUP_NAMES)] the held groups after step t (held_groups)
     states: list[FMAState]  # T+1 states (initial, then after each step) if recorded, else []
     neighbours: list[torch.Tensor]  # T+1 neighbour matrices [B, N, N] if recorded, else []
 
@@ -37,6 +38,9 @@ class Episode:
     """The order of ``reward``'s last axis: R(t), then :data:`~iamappo.env.core.TERMS`."""
     EVENT_NAMES = EVENTS
     """The order of ``events``' last axis: :data:`~iamappo.env.core.EVENTS`."""
+    GROUP_NAMES = GROUP_FIGURES
+    """The order of ``groups``' last axis: :data:`~iamappo.env.core.GROUP_FIGURES` (how many
+    groups are held, their summed spread, how many are collapsed)."""
 
     @property
     def returns(self) -> torch.Tensor:
@@ -47,6 +51,10 @@ class Episode:
     def event_totals(self) -> torch.Tensor:
         """``[B, len(EVENT_NAMES)]`` per-episode event counts."""
         return self.events.sum(0)
+
+    def groups_of(self, name: str) -> torch.Tensor:
+        """``[T, B]`` per-step values of ``name``, one of :attr:`GROUP_NAMES`."""
+        return self.groups[..., _position(self.GROUP_NAMES, name, "group figure")]
 
     def reward_of(self, name: str) -> torch.Tensor:
         """``[T, B]`` per-step values of ``name``, one of :attr:`REWARD_NAMES`."""
@@ -85,7 +93,7 @@ def rollout(
     """
     rule = make_rule(division)
     env.reset(seed)
-    rewards, events, patterns, counts, bits = [], [], [], [], []
+    rewards, events, patterns, counts, bits, groups = [], [], [], [], [], []
     states, neighbours = ([env.state], [env.obs.neighbours]) if record else ([], [])
     for _ in range(env.config.episode_length):
         pattern = rule(env)
@@ -97,6 +105,7 @@ def rollout(
         events.append(result.events.stacked())
         patterns.append(pattern)
         counts.append(result.neighbour_count)
+        groups.append(held_groups(env.config, env.tables, result.final_state.p, pattern))
         if record:
             states.append(result.final_state)
             neighbours.append(result.final_obs.neighbours)
@@ -106,6 +115,7 @@ def rollout(
         pattern=torch.stack(patterns),
         neighbour_count=torch.stack(counts),
         bits=torch.stack(bits),
+        groups=torch.stack(groups),
         states=states,
         neighbours=neighbours,
     )
