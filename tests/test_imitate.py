@@ -20,6 +20,7 @@ from iamappo.hierarchy.rollout import actor_policy, heuristic_policy, random_pol
 from iamappo.hierarchy.rules import (
     DivisionPolicy,
     LearnedRule,
+    central_confidence,
     division_feature_dim,
     division_features,
 )
@@ -196,6 +197,8 @@ def test_bad_configs_name_the_field() -> None:
         ("hidden_sizes", ()),
         ("checkpoint_every", 0),
         ("features", "beta"),
+        ("dagger_rounds", 30),  # every round starts an epoch: at most epochs - 1
+        ("dagger_episodes", 0),
     ):
         with pytest.raises(ConfigError, match=rf"ImitateConfig\.{field}="):
             ImitateConfig(**{field: value})
@@ -223,16 +226,42 @@ def test_the_student_acts_while_the_central_rule_decides(tmp_path: Path) -> None
     run = imitate.train(TINY.replace(epochs=1), student_dir, tmp_path / "imitate", progress=False)
     student, _ = distill.load(student_dir)
     demos = collect_demonstrations(TINY_ENV, actor_policy(student), 4, TINY.seed + 1)
-    expected = agreement_report(imitate.load(run)[0], demos, Tables(TINY_ENV))
+    pi_f = imitate.load(run)[0]
+    expected = agreement_report(pi_f, demos, Tables(TINY_ENV))
+    # and in pi_f's own closed loop: the same seeds, pi_f deciding
+    closed = collect_demonstrations(TINY_ENV, actor_policy(student), 4, TINY.seed + 1, pi_f=pi_f)
+    expected |= {
+        f"closed/{k}": v for k, v in agreement_report(pi_f, closed, Tables(TINY_ENV)).items()
+    }
     recorded = read_artifact(run).info  # held out: 4 episodes of seed + 1 under pi_s
     assert recorded.keys() == expected.keys()
     for key, value in expected.items():
         assert recorded[key] == value or (math.isnan(recorded[key]) and math.isnan(value)), key
 
 
-def test_kill_and_resume_equals_uninterrupted(tmp_path: Path, monkeypatch) -> None:
+def test_closed_loop_demonstrations_follow_pi_f_and_carry_the_rules_labels() -> None:
+    always_f4 = Constant([0.0, 1.0])
+    demos = collect_demonstrations(EASY, heuristic_policy, 4, seed=3, pi_f=always_f4)
+    # h_i ends with the one-hot of the pattern agent i holds: F8 at the reset, then pi_f's F4
+    assert bool((demos.h[0, ..., -2:] == torch.tensor([1.0, 0.0])).all())
+    assert bool((demos.h[1:, ..., -2:] == torch.tensor([0.0, 1.0])).all())
+    # the labels are the central rule's on those states, not pi_f's
+    env = FMAEnv(EASY, num_envs=4, seed=3)
+    for t in range(EASY.episode_length):
+        torch.testing.assert_close(demos.z[t], central_confidence(env.tables, env.state))
+        four = torch.full((4, 8), 4)
+        env.step(heuristic_policy(env, four), four)
+    assert bool((demos.z[1:, ..., 0] == 1).any()) and bool((demos.z[1:, ..., 1] == 1).any())
+
+
+@pytest.mark.parametrize("rounds", [0, 2])
+def test_kill_and_resume_equals_uninterrupted(tmp_path: Path, monkeypatch, rounds: int) -> None:
+    config = TINY.replace(dagger_rounds=rounds, dagger_episodes=3)
     student = make_student(tmp_path / "distill", TINY_ENV)
-    whole = imitate.train(TINY, student, tmp_path / "a", False, False)
+    whole = imitate.train(config, student, tmp_path / "a", False, False)
+    if rounds:  # rounds before epochs 2 and 3 (0-based 1, 2): 3 episodes of 8 steps x 8 agents
+        state = load_checkpoint(latest_checkpoint(tmp_path / "a"))[0]
+        assert state["dagger"]["obs"].shape == (rounds * 3 * 8 * 8, 43)
     saves = {"n": 0}
     real_save = iamappo.common.run.save_checkpoint
 
@@ -245,14 +274,14 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path: Path, monkeypatch) -> No
 
     monkeypatch.setattr(iamappo.common.run, "save_checkpoint", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        imitate.train(TINY, student, tmp_path / "b", False, False)
+        imitate.train(config, student, tmp_path / "b", False, False)
     monkeypatch.setattr(iamappo.common.run, "save_checkpoint", real_save)
     assert not (tmp_path / "b" / RECORD).exists()
     with pytest.raises(TrainingError, match="resume=True"):
-        imitate.train(TINY, student, tmp_path / "b", False, False)
+        imitate.train(config, student, tmp_path / "b", False, False)
     with pytest.raises(CheckpointError, match="lr"):
-        imitate.train(TINY.replace(lr=1e-4), student, tmp_path / "b", True, False)
+        imitate.train(config.replace(lr=1e-4), student, tmp_path / "b", True, False)
     moved = shutil.copytree(student, tmp_path / "moved")  # the student moved: still the same
-    resumed = imitate.train(TINY, moved, tmp_path / "b", True, False)
+    resumed = imitate.train(config, moved, tmp_path / "b", True, False)
     for name in (WEIGHTS, RECORD, "metrics.csv"):
         assert (whole / name).read_bytes() == (resumed / name).read_bytes(), name

@@ -304,12 +304,13 @@ def _recorder(
 
 
 class StudentPairs:
-    """The DAgger pairs (h'_i, a) collected so far, and how many rounds they hold; checkpointed
-    with the run (``state_dict`` / ``load_state_dict``) so a resumed run trains on the same data."""
+    """The DAgger pairs (input, label) collected so far, and how many rounds they hold:
+    (h'_i, a) here, (h_i, z_i) for pi_f's imitation. Checkpointed with the run (``state_dict`` /
+    ``load_state_dict``) so a resumed run trains on the same data."""
 
-    def __init__(self, obs_dim: int, device: str | torch.device) -> None:
+    def __init__(self, obs_dim: int, device: str | torch.device, act_dim: int = 2) -> None:
         self.obs = torch.zeros((0, obs_dim), device=device)
-        self.action = torch.zeros((0, 2), device=device)
+        self.action = torch.zeros((0, act_dim), device=device)
         self.rounds = 0
 
     def add(self, obs: torch.Tensor, action: torch.Tensor) -> None:
@@ -323,6 +324,12 @@ class StudentPairs:
         self.obs = state["obs"].to(self.obs.device)  # checkpoints load on the CPU
         self.action = state["action"].to(self.action.device)
         self.rounds = int(state["rounds"])
+
+
+def dagger_starts(epochs: int, rounds: int) -> list[int]:
+    """The epochs (0-based) before which each of ``rounds`` DAgger rounds collects: evenly
+    spaced, the first after ``epochs // (rounds + 1)`` epochs on the initial data."""
+    return [r * epochs // (rounds + 1) for r in range(1, rounds + 1)]
 
 
 def student_states(
@@ -432,9 +439,7 @@ def train(
         parts["dagger"] = pairs
     if run.restored is not None:
         restore(run.restored, parts)
-    starts = [
-        r * config.epochs // (config.dagger_rounds + 1) for r in range(1, config.dagger_rounds + 1)
-    ]
+    starts = dagger_starts(config.epochs, config.dagger_rounds)
 
     with run:
         # update: epochs of minibatch steps on the MSE of eq. (distillation update)

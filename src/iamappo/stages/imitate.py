@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -81,6 +82,13 @@ class ImitateConfig(ConfigBase):
     inputs: str = "raw"
     """What pi_f computes on (``common.networks.INPUTS``): h_i as it is, or with its o_i part
     relative to p_i (see docs/assumptions.md)."""
+    dagger_rounds: int = 0
+    """Rounds of pi_f's own closed loop (DAgger): at evenly spaced epochs, ``dagger_episodes``
+    episodes in which pi_f decides (with confidence communication) and pi_s acts, every
+    agent-step labelled with the central rule's instruction there; the pairs join the training
+    set. 0 is the paper's imitation, on CE-MAPPO's states alone."""
+    dagger_episodes: int = 64
+    """Episodes per DAgger round."""
     seed: int = 0
     """Seed of the training episodes (held-out: seed + 1), pi_f's init and the minibatch order."""
     device: str = "cpu"
@@ -94,8 +102,13 @@ class ImitateConfig(ConfigBase):
         need = self.need
         for name in ("episodes", "heldout_episodes", "epochs", "batch_size"):
             need(getattr(self, name) >= 1, name, "an int >= 1")
-        for name in ("checkpoint_every", "keep_checkpoints"):
+        for name in ("checkpoint_every", "keep_checkpoints", "dagger_episodes"):
             need(getattr(self, name) >= 1, name, "an int >= 1")
+        need(
+            0 <= self.dagger_rounds < self.epochs,
+            "dagger_rounds",
+            f"an int from 0 to epochs - 1 = {self.epochs - 1} (each round starts an epoch)",
+        )
         self.need_seed()
         need(self.features in FEATURE_SETS, "features", f"one of {FEATURE_SETS}")
         need(self.inputs in INPUTS, "inputs", f"one of {list(INPUTS)}")
@@ -123,11 +136,14 @@ def collect_demonstrations(
     seed: int,
     device: str = "cpu",
     features: str = "o",
+    pi_f: DivisionPolicy | None = None,
 ) -> Demonstrations:
-    """Run ``episodes`` CE-MAPPO episodes in one batch: pi_f* decides, ``policy`` acts.
+    """Run ``episodes`` episodes in one batch: pi_f* decides (CE-MAPPO), or ``pi_f`` with
+    confidence communication if given (its own closed loop, DAgger); ``policy`` acts.
 
     At every step, before acting, each agent's (h_i, z_i) and the neighbour sets are stored;
-    h_i is :func:`~iamappo.hierarchy.rules.division_features` of the set ``features``.
+    h_i is :func:`~iamappo.hierarchy.rules.division_features` of the set ``features``, z_i the
+    central rule's instruction on that state, whoever decides.
     """
     env = FMAEnv(env_config, num_envs=episodes, device=device, seed=seed)
     h, z, neighbours = [], [], []
@@ -137,7 +153,10 @@ def collect_demonstrations(
             h.append(division_features(env, features))
             z.append(instruction)
             neighbours.append(env.obs.neighbours)
-            pattern = pattern_from_confidence(env.tables, instruction)
+            if pi_f is None:
+                pattern = pattern_from_confidence(env.tables, instruction)
+            else:
+                pattern = decide(pi_f, env.tables, h[-1], neighbours[-1])[1]
             env.step(policy(env, pattern), pattern)
     return Demonstrations(h=torch.stack(h), z=torch.stack(z), neighbours=torch.stack(neighbours))
 
@@ -268,22 +287,41 @@ def train(
         checkpoint_every=config.checkpoint_every,
         keep_checkpoints=config.keep_checkpoints,
     )
-    parts = {"policy": pi_f, "optim": optim, "order_rng": order}
+    parts: dict[str, Any] = {"policy": pi_f, "optim": optim, "order_rng": order}
+    own = distill.StudentPairs(h.shape[-1], dev, act_dim=env_config.num_formations)
+    if config.dagger_rounds:
+        parts["dagger"] = own
     if run.restored is not None:
         restore(run.restored, parts)
+    starts = distill.dagger_starts(config.epochs, config.dagger_rounds)
 
     with run:
         while not run.finished:
+            if own.rounds < config.dagger_rounds and run.step >= starts[own.rounds]:
+                seed = config.seed + 1000 * (own.rounds + 1)  # never a collection seed above
+                closed = collect_demonstrations(
+                    env_config,
+                    policy,
+                    config.dagger_episodes,
+                    seed,
+                    config.device,
+                    config.features,
+                    pi_f,
+                )
+                own.add(closed.h.flatten(0, 2), closed.z.flatten(0, 2))
+            data_h, data_z = (
+                (torch.cat([h, own.obs]), torch.cat([z, own.action])) if own.rounds else (h, z)
+            )
             # update: MSE of pi_f(h_i) to z_i over shuffled minibatches
             total = torch.zeros((), device=dev)
-            for idx in torch.randperm(h.shape[0], generator=order).split(config.batch_size):
+            for idx in torch.randperm(data_h.shape[0], generator=order).split(config.batch_size):
                 idx = idx.to(dev)
-                loss = torch.nn.functional.mse_loss(pi_f(h[idx]), z[idx])
+                loss = torch.nn.functional.mse_loss(pi_f(data_h[idx]), data_z[idx])
                 optim.zero_grad()
                 loss.backward()
                 optim.step()
                 total += loss.detach() * idx.numel()
-            train_loss = float(total) / h.shape[0]
+            train_loss = float(total) / data_h.shape[0]
             if not math.isfinite(train_loss):
                 raise TrainingError(f"epoch {run.step + 1}: the imitation loss is {train_loss}")
             report = agreement_report(pi_f, heldout, tables)
@@ -304,9 +342,28 @@ def train(
         upstream={"distill": student_record.identity()},
         env=env_config.to_dict(),
         network=pi_f.spec(),
-        info=agreement_report(pi_f, heldout, tables),
+        info=agreement_report(pi_f, heldout, tables)
+        | closed_loop_report(
+            pi_f, env_config, policy, config.heldout_episodes, config.seed + 1, config.device
+        ),
     )
     return out
+
+
+def closed_loop_report(
+    pi_f: DivisionPolicy,
+    env_config: FMAConfig,
+    policy: Policy,
+    episodes: int,
+    seed: int,
+    device: str = "cpu",
+) -> dict[str, float]:
+    """:func:`agreement_report` keyed ``closed/...``, on ``episodes`` episodes of ``seed`` in
+    which ``pi_f`` decides and ``policy`` acts: how pi_f agrees with the central rule on the
+    states it leads to itself, not on CE-MAPPO's."""
+    closed = collect_demonstrations(env_config, policy, episodes, seed, device, pi_f.features, pi_f)
+    report = agreement_report(pi_f, closed, Tables(env_config, device))
+    return {f"closed/{k}": v for k, v in report.items()}
 
 
 def load(
@@ -339,11 +396,13 @@ def evaluate(
     device: str = "cpu",
 ) -> dict[str, float]:
     """:func:`agreement_report` of pi_f on ``episodes`` fresh CE-MAPPO episodes (seed ``seed``)
-    in which the pi_s of ``distill_dir`` (the one pi_f was imitated under) acts."""
+    in which the pi_s of ``distill_dir`` (the one pi_f was imitated under) acts, and
+    :func:`closed_loop_report` on the same seed."""
     pi_f, _ = load(run_dir, distill_dir, device)
     student, student_record = distill.load(distill_dir, device=device)
     env_config = FMAConfig.from_dict(student_record.env or {})
-    demos = collect_demonstrations(
-        env_config, actor_policy(student), episodes, seed, device, pi_f.features
+    policy = actor_policy(student)
+    demos = collect_demonstrations(env_config, policy, episodes, seed, device, pi_f.features)
+    return agreement_report(pi_f, demos, Tables(env_config, device)) | closed_loop_report(
+        pi_f, env_config, policy, episodes, seed, device
     )
-    return agreement_report(pi_f, demos, Tables(env_config, device))
