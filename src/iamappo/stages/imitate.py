@@ -4,9 +4,11 @@ Data: run CE-MAPPO (the central rule pi_f* decides, the distilled pi_s acts) and
 every agent-step, h_i (what agent i hears, :func:`~iamappo.hierarchy.rules.division_features`) and
 the central rule's one-hot instruction z_i (eq. (central control)). Training: minimise the MSE
 between pi_f(h_i) and z_i over minibatches (paper: L(theta_f) = sum_t sum_i ||pi_f(h_i) - z_i||,
-named an MSE loss). Reports on held-out CE-MAPPO episodes: how often the pattern pi_f's agents
-choose (after confidence communication and aggregation) equals the central rule's, and how often
-a teammate under that pattern is beyond delta_com.
+named an MSE loss). With ``dagger_rounds``, rounds of pi_f's own closed loop, labelled by the
+central rule, join the data (DAgger). Reports on held-out CE-MAPPO episodes: how often the
+pattern pi_f's agents choose (after confidence communication and aggregation) equals the central
+rule's, and how often a teammate under that pattern is beyond delta_com; and the same in pi_f's
+own closed loop.
 
 ``train`` writes, into its directory (``imitate`` in a reproduce run)::
 
