@@ -134,6 +134,14 @@ def test_tables_and_figures(tmp_path: Path) -> None:
     assert "| CE | 14.40 | 0.20 | 14.60 | CE/RAN-MAPPO | 11.70 | 1.44 | 13.14 |" in table
     assert "| IL | - | 4.70 | 4.70 | IL-MAPPO |" in table
     assert methods_markdown(PAPERLIKE).count("\n") == 1 + len(PAPERLIKE)
+    # the group figures beside R_f = 0; an evaluation from before them shows a dash
+    grouped = {"AT": {**PAPERLIKE["AT"], "formation_ok_collapsed": 0.38, "group_spread": 0.31}}
+    row = methods_markdown(grouped).splitlines()[-1].split(" | ")
+    assert row[-5:-2] == ["70%", "38%", "0.31"]
+    assert methods_markdown({"AT": PAPERLIKE["AT"]}).splitlines()[-1].split(" | ")[-4:-2] == [
+        "—",
+        "—",
+    ]
     for plot in (plot_returns, plot_events):
         out = plot(PAPERLIKE, tmp_path / f"{plot.__name__}.png")
         assert Image.open(out).size[0] > 300
