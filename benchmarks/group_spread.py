@@ -22,7 +22,7 @@ import torch
 from policies_args import policies_of, policies_parser
 
 from iamappo.env import FMAConfig, FMAEnv
-from iamappo.env.core import COLLAPSED, Tables, group_geometry, group_spread
+from iamappo.env.core import GROUP_FIGURES, Tables, chosen_groups, group_spread
 from iamappo.evaluation.methods import METHODS, build
 from iamappo.hierarchy.rollout import Episode, actor_policy, heuristic_policy, rollout
 from iamappo.hierarchy.rules import fixed_rule
@@ -30,26 +30,23 @@ from iamappo.stages import teacher
 
 
 def spread_figures(config: FMAConfig, tables: Tables, episode: Episode) -> dict[str, float]:
-    """The figures of the module's docstring for one recorded ``episode``."""
+    """The figures of the module's docstring for one recorded ``episode``: the spread by
+    formation from its states, the rest from what every rollout records (``Episode.groups``)."""
     counts = [m.shape[0] for m in tables.members]
     sizes = torch.cat([torch.full((g,), c) for g, c in zip(counts, config.formations, strict=True)])
     by_size: dict[int, list[torch.Tensor]] = {c: [] for c in config.formations}
-    collapsed_steps, held_all, collapsed_all = [], [], []
     for t, state in enumerate(episode.states[1:]):
-        kidx = tables.pattern_index(episode.pattern[t])
-        present = group_geometry(tables, state.p, kidx)[0]  # [B, G]
+        present = chosen_groups(tables, tables.pattern_index(episode.pattern[t]))[0]  # [B, G]
         spread = group_spread(config, tables, state.p)
         for c in config.formations:
             by_size[c].append(spread[present & (sizes == c)])
-        collapsed = present & (spread < COLLAPSED)
-        held_all.append(present.sum())
-        collapsed_all.append(collapsed.sum())
-        collapsed_steps.append(collapsed.any(-1) & (episode.reward_of("R_f")[t] == 0))
     held = {c: torch.cat(v) for c, v in by_size.items()}
     out = {f"F{c}": float(v.mean()) if v.numel() else math.nan for c, v in held.items()}
-    out["collapsed"] = float(sum(collapsed_all) / sum(held_all))
-    out["ok_collapsed"] = float(torch.stack(collapsed_steps).float().mean())
-    out["ok"] = float((episode.reward_of("R_f") == 0).float().mean())
+    total = episode.groups.sum((0, 1))
+    out["collapsed"] = float(total[GROUP_FIGURES.index("collapsed")] / total[0])
+    ok = episode.reward_of("R_f") == 0
+    out["ok_collapsed"] = float((ok & (episode.groups_of("collapsed") > 0)).float().mean())
+    out["ok"] = float(ok.float().mean())
     out["R"] = float(episode.return_of("R").mean())
     return out
 

@@ -404,7 +404,7 @@ def group_geometry(
     belongs to {i} U m_i^c, so agents that disagree give overlapping groups, and each existing
     group counts once.
     """
-    b, n = kidx.shape
+    b = kidx.shape[0]
     centres, errors = [], []
     formations = zip(tables.members, tables.members_in_order, tables.templates, strict=True)
     for members, in_order, template in formations:
@@ -415,13 +415,22 @@ def group_geometry(
         centre = pos.mean(dim=-2)
         centres.append(centre)
         errors.append(hausdorff(pos - centre.unsqueeze(-2), template))
+    present, gid = chosen_groups(tables, kidx)
+    return present, torch.cat(centres, dim=1), torch.cat(errors, dim=1), gid
+
+
+def chosen_groups(tables: Tables, kidx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(present [B, G] bool, each agent's chosen group [B, N] long) under per-agent formation
+    indices ``kidx [B, N]``: the groups of :func:`group_geometry` that exist, without their
+    geometry."""
+    b, n = kidx.shape
     gid = tables.group_id.view(-1).index_select(
-        0, (kidx * n + torch.arange(n, device=p.device)).view(-1)
+        0, (kidx * n + torch.arange(n, device=kidx.device)).view(-1)
     )
     gid = gid.view(b, n)
-    present = torch.zeros(b, tables.num_groups, dtype=torch.bool, device=p.device)
+    present = torch.zeros(b, tables.num_groups, dtype=torch.bool, device=kidx.device)
     present.scatter_(1, gid, True)
-    return present, torch.cat(centres, dim=1), torch.cat(errors, dim=1), gid
+    return present, gid
 
 
 def group_spread(config: FMAConfig, tables: Tables, p: torch.Tensor) -> torch.Tensor:
@@ -453,7 +462,7 @@ def held_groups(
     """``[B, 3]`` per env, of the groups held under ``pattern [B, N]`` at ``p [B, N, 2]``
     (those R_f charges): how many, their summed :func:`group_spread`, how many are collapsed
     (:data:`GROUP_FIGURES`)."""
-    present = group_geometry(tables, p, tables.pattern_index(pattern))[0]  # [B, G]
+    present = chosen_groups(tables, tables.pattern_index(pattern))[0]  # [B, G]
     spread = group_spread(config, tables, p)
     held = present.to(p.dtype)
     collapsed = (present & (spread < COLLAPSED)).to(p.dtype)
