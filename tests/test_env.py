@@ -20,6 +20,7 @@ from iamappo.env.core import (
     initial_state,
     observe,
 )
+from iamappo.env.geometry import hausdorff
 from iamappo.env.heuristic import heuristic_action
 from iamappo.hierarchy.rollout import Episode, heuristic_policy, random_policy, rollout
 from iamappo.hierarchy.rules import central_rule, fixed_rule
@@ -178,6 +179,32 @@ def test_agent_id_appends_each_agents_one_hot_to_h_i_and_nothing_else() -> None:
     a, b = plain.step(action), ided.step(action)
     assert torch.equal(b.obs.team[..., 34:], eye) and torch.equal(b.obs.local, a.obs.local)
     assert torch.equal(b.reward.total, a.reward.total)  # the task itself is unchanged
+
+
+def test_agent_slot_appends_each_agents_own_template_vertex_to_h_i() -> None:
+    plain = FMAEnv(num_envs=3, seed=0)
+    slotted = FMAEnv(FMAConfig(agent_slot=True), num_envs=3, seed=0)
+    both = FMAEnv(FMAConfig(agent_id=True, agent_slot=True), num_envs=3, seed=0)
+    assert slotted.config.team_obs_dim == 36 and both.config.team_obs_dim == 44
+    radius = {8: 0.9, 4: 0.7}
+    for pattern in (plain.state.pattern, torch.full((3, 8), 4), torch.tensor([[8, 4] * 4] * 3)):
+        h, h_slot, h_both = (env.observe_team(pattern)[0] for env in (plain, slotted, both))
+        slot = h_slot[..., 34:]
+        assert torch.equal(h_slot[..., :34], h) and torch.equal(h_both[..., 42:], slot)
+        assert torch.equal(h_both[..., 34:42], torch.eye(8).expand(3, 8, 8))
+        want = torch.tensor([radius[int(c)] for c in pattern[0]]).expand(3, 8)
+        torch.testing.assert_close(torch.linalg.vector_norm(slot, dim=-1), want)
+    for c, teams in ((8, [range(8)]), (4, [range(4), range(4, 8)])):
+        slot = slotted.observe_team(torch.full((3, 8), c))[0][0, :, 34:]
+        for team in teams:  # a team's slots are its template: distinct, centred on the group
+            vertices = slot[list(team)]
+            assert torch.pdist(vertices).min() > 0.5
+            torch.testing.assert_close(vertices.mean(0), torch.zeros(2), atol=1e-6, rtol=0)
+            template = slotted.tables.templates[slotted.config.formation_index(c)]
+            assert float(hausdorff(vertices, template)) < 1e-6  # R_f's distance: on it
+    action = torch.rand(3, 8, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    a, b = plain.step(action), slotted.step(action)
+    assert torch.equal(b.obs.local, a.obs.local) and torch.equal(b.reward.total, a.reward.total)
 
 
 def test_heuristic_beats_random_actions_by_a_wide_margin() -> None:

@@ -111,11 +111,14 @@ def test_relative_obs_passes_the_identity_through() -> None:
     assert torch.allclose(relative_obs(obs, id_dim=4), torch.tensor([want]))
 
 
-def test_agent_identity_lets_a_shared_actor_split_a_point() -> None:
+def test_agent_identity_or_slot_lets_a_shared_actor_split_a_point() -> None:
     # a group gathered into one point: without identity every member sees the same h'_i, so a
     # shared deterministic actor moves them as one; with it, they can part
-    for agent_id in (False, True):
-        config = FMAConfig(agent_id=agent_id)
+    for config, parts in (
+        (FMAConfig(), False),
+        (FMAConfig(agent_id=True), True),
+        (FMAConfig(agent_slot=True), True),
+    ):
         env = FMAEnv(config, num_envs=2, seed=0)
         env.reset(0)
         env.state.p[:] = torch.tensor([0.5, -0.3])
@@ -127,7 +130,7 @@ def test_agent_identity_lets_a_shared_actor_split_a_point() -> None:
         with torch.no_grad():
             action = actor(env.observe_team(env.state.pattern)[0])  # [B, N, 2]
         spread = (action - action[:, :1]).abs().amax()
-        assert (spread > 1e-2) == agent_id, agent_id
+        assert (spread > 1e-2) == parts, config
 
 
 def test_an_actor_spec_records_its_identity_width() -> None:

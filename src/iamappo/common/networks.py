@@ -59,7 +59,7 @@ OWN_DIM, SLOT_DIM = 6, 4
 def relative_obs(obs: torch.Tensor, id_dim: int = 0) -> torch.Tensor:
     """``obs [..., 6 + 4 S + id_dim]`` with ``p_e`` and every filled slot's ``p_j`` replaced by
     their offset from ``p_i``: ``[p_i, v_i, p_e - p_i, (p_j - p_i, v_j), ..., id]``. Empty slots
-    stay zero; the last ``id_dim`` floats (the agent's identity, ``FMAConfig.agent_id``) pass
+    stay zero; the last ``id_dim`` floats (the agent's identity, ``FMAConfig.id_dim``) pass
     through."""
     body, ident = obs[..., : obs.shape[-1] - id_dim], obs[..., obs.shape[-1] - id_dim :]
     own, slots = body[..., :OWN_DIM], body[..., OWN_DIM:].unflatten(-1, (-1, SLOT_DIM))

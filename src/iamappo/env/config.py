@@ -64,6 +64,12 @@ class FMAConfig(ConfigBase):
     as the members of a group gathered into one point do, can then act differently. A labelled
     variant (docs/assumptions.md, "agent identity"): the paper's h'_i has none, and pi_f's
     o_i never does."""
+    agent_slot: bool = False
+    """Whether h'_i ends with the agent's slot: the vertex of its formation's template that is
+    its own (its rank in its team, the slot the scripted controller pulls it to), an offset
+    ``(x, y)`` in m from its group's centre. A form of agent identity that a policy can read
+    as a place to stand (docs/assumptions.md, "agent slot in h'_i"); a labelled variant, like
+    :attr:`agent_id`, and after it when both are on."""
     comm_range: float = 2.0
     """delta_com (m): j is a neighbour of i iff ||p_i - p_j|| < comm_range."""
     target_radius: float = 8.0
@@ -179,8 +185,9 @@ class FMAConfig(ConfigBase):
 
     @property
     def id_dim(self) -> int:
-        """The floats of h'_i's agent identity: N with :attr:`agent_id`, else 0."""
-        return self.num_agents if self.agent_id else 0
+        """The floats of h'_i's agent identity: N with :attr:`agent_id`, plus 2 with
+        :attr:`agent_slot`."""
+        return self.num_agents * self.agent_id + 2 * self.agent_slot
 
     @property
     def state_dim(self) -> int:

@@ -201,7 +201,8 @@ class Tables:
         self.group_id = group_id.to(device)  # [K, N]
         self.team_weights = team_weights.to(device)  # [K, N, N], row i averages i's group
         self.slot = slot.to(device)  # [K, N, 2], template vertex of agent i (rank in its team)
-        self.identity = torch.eye(n, device=device)[:, : config.id_dim]  # [N, id_dim]
+        self.identity = torch.eye(n, device=device)[:, : n * config.agent_id]  # [N, N or 0]
+        self.slot_in_obs = config.agent_slot
         lo, hi = zip(*config.division_intervals, strict=True)
         self.interval_lo = torch.tensor(lo, device=device)  # [K]
         self.interval_hi = torch.tensor(hi, device=device)  # [K]
@@ -353,7 +354,7 @@ def observe(
         own=own,
         local=torch.cat([own, heard.view(b, n, -1)], dim=-1),
         local_mask=local_mask,
-        team=team_obs(tables, own, team),
+        team=team_obs(tables, own, team, kidx),
         team_mask=team_mask,
         team_lost=team_lost,
         state=torch.cat([pv.view(b, -1), state.p_e, state.v_e], dim=-1),
@@ -361,14 +362,19 @@ def observe(
     )
 
 
-def team_obs(tables: Tables, own: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+def team_obs(
+    tables: Tables, own: torch.Tensor, slots: torch.Tensor, kidx: torch.Tensor
+) -> torch.Tensor:
     """h'_i ``[B, N, team_obs_dim]``: ``own [B, N, OWN_DIM]``, the teammate ``slots
     [B, N, S, SLOT_DIM]`` flattened, then the agent's one-hot index if the task has
-    ``agent_id``."""
+    ``agent_id`` and its template slot under formation indices ``kidx [B, N]`` if it has
+    ``agent_slot``."""
     b, n = own.shape[:2]
     parts = [own, slots.flatten(2)]
     if tables.identity.shape[-1]:
         parts.append(tables.identity.expand(b, n, -1))
+    if tables.slot_in_obs:
+        parts.append(tables.slot[kidx, torch.arange(n, device=kidx.device)])
     return torch.cat(parts, dim=-1)
 
 

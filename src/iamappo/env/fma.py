@@ -143,7 +143,7 @@ class FMAEnv:
         pv = torch.cat([self.state.p, self.state.v], dim=-1)
         kidx = self.tables.pattern_index(pattern.long())
         slots, mask, _ = core.team_slots(self.tables, kidx, pv, self.obs.neighbours)
-        return core.team_obs(self.tables, self.obs.own, slots), mask
+        return core.team_obs(self.tables, self.obs.own, slots, kidx), mask
 
     def render(self, env_index: int = 0) -> np.ndarray:
         """An RGB frame ``[H, W, 3]`` uint8 of env ``env_index``."""
