@@ -12,6 +12,7 @@ import torch
 from iamappo.common.artifact import WEIGHTS, read_artifact, state_bytes, write_artifact
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
+from iamappo.common.runlog import read_csv
 from iamappo.env.config import FMAConfig
 from iamappo.env.fma import FMAEnv
 from iamappo.evaluation.methods import METHODS, Artifacts, build, method
@@ -153,6 +154,25 @@ def test_finetuned_artifact_refuses_another_student_or_pi_f(tmp_path: Path) -> N
     assert not (tmp_path / "ia2").exists()
 
 
+def test_selection_keeps_the_actor_that_scores_best_on_its_own_episodes(tmp_path: Path) -> None:
+    student = make_student(tmp_path / "student")
+    last = finetune.train(config("ce"), student, tmp_path / "last", progress=False)
+    chosen = config("ce", select_every=1, select_episodes=3)
+    out = finetune.train(chosen, student, tmp_path / "chosen", progress=False)
+    score = finetune.selection_score(ENV, CentralRule(), 3, finetune.SELECT_SEED + TINY.seed)
+    actor = finetune.load(out, student, rule="ce")[0]
+    state = torch.get_rng_state()
+    first = score(actor)
+    assert score(actor) == first  # the same episodes
+    assert torch.equal(torch.get_rng_state(), state)  # and no draw on torch's own RNG
+    rows = read_csv(tmp_path / "chosen" / "metrics.csv")
+    assert len(rows["select/R"]) == TINY.num_iterations  # one score after every iteration
+    assert first == max(rows["select/R"])
+    # the training is the same run: its last iterate is the unselected artifact
+    assert rows["loss/policy"] == read_csv(tmp_path / "last" / "metrics.csv")["loss/policy"]
+    assert score(finetune.load(last, student, rule="ce")[0]) == rows["select/R"][-1]
+
+
 def test_finetune_refuses_bad_configs(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"FinetuneConfig\.rule='lf'"):
         FinetuneConfig(rule="lf")
@@ -160,6 +180,10 @@ def test_finetune_refuses_bad_configs(tmp_path: Path) -> None:
         FinetuneConfig(reward="R_f")
     with pytest.raises(ConfigError, match="w_at"):
         FinetuneConfig(w_at=-1.0)
+    with pytest.raises(ConfigError, match="select_every"):
+        FinetuneConfig(select_every=-1)
+    with pytest.raises(ConfigError, match="select_episodes"):
+        FinetuneConfig(select_episodes=0)
     with pytest.raises(ConfigError, match="unknown FinetuneConfig field"):
         FinetuneConfig.from_dict({"division": "ce"})  # renamed: rule
     student = make_student(tmp_path / "student")

@@ -413,3 +413,68 @@ def test_a_partner_that_leaves_every_step_to_the_learner_changes_nothing() -> No
         plain.actor.state_dict().items(), partnered.actor.state_dict().values(), strict=True
     ):
         torch.testing.assert_close(a, b, msg=key)
+
+
+def _scored(scores: list[float]):
+    """A select function that returns ``scores`` in turn and keeps each actor it scored."""
+    seen: list[dict[str, torch.Tensor]] = []
+
+    def select(actor) -> float:
+        seen.append({k: v.detach().clone() for k, v in actor.state_dict().items()})
+        return scores[len(seen) - 1]
+
+    return select, seen
+
+
+def test_selection_returns_the_best_scored_actor_and_leaves_the_training_as_it_was(
+    tmp_path: Path,
+) -> None:
+    plain = run(tmp_path / "plain")  # 4 iterations
+    select, seen = _scored([-3.0, -1.0, -2.0])
+    chosen = run(tmp_path / "chosen", select=select, select_every=2)
+    # scored after iterations 2 and 4 (the last), so a third score is never asked for
+    assert len(seen) == 2
+    rows = read_csv(tmp_path / "chosen" / "metrics.csv")
+    assert rows["select/R"][1] == -3.0 and rows["select/R"][3] == -1.0
+    assert math.isnan(rows["select/R"][0]) and math.isnan(rows["select/R"][2])
+    # the best score came last: the returned actor is the last iterate, the same as unselected
+    assert all(torch.equal(v, plain.actor.state_dict()[k]) for k, v in seen[1].items())
+    assert all(torch.equal(v, seen[1][k]) for k, v in chosen.actor.state_dict().items())
+    assert rows["loss/policy"] == read_csv(tmp_path / "plain" / "metrics.csv")["loss/policy"]
+    select, seen = _scored([-1.0, -3.0])
+    earlier = run(tmp_path / "earlier", select=select, select_every=2)
+    assert all(torch.equal(v, seen[0][k]) for k, v in earlier.actor.state_dict().items())
+    assert not all(torch.equal(v, seen[1][k]) for k, v in earlier.actor.state_dict().items())
+    assert all(
+        torch.equal(v, plain.critic.state_dict()[k]) for k, v in earlier.critic.state_dict().items()
+    )
+
+
+def test_selection_survives_a_crash_and_a_resume(tmp_path: Path) -> None:
+    select, seen = _scored([-1.0, -5.0, -4.0, -2.0])
+    whole = run(tmp_path / "whole", select=select, select_every=1)
+    scores = iter([-1.0, -5.0])
+
+    def crash_on_the_third(actor) -> float:
+        value = next(scores, None)
+        if value is None:
+            raise RuntimeError("killed")
+        return value
+
+    with pytest.raises(RuntimeError, match="killed"):
+        run(tmp_path / "resumed", select=crash_on_the_third, select_every=1)
+    rest = iter([-4.0, -2.0])
+    resumed = run(
+        tmp_path / "resumed", select=lambda actor: next(rest), select_every=1, resume=True
+    )
+    for key, value in whole.actor.state_dict().items():  # the first, best-scored, in both
+        assert torch.equal(value, seen[0][key]) and torch.equal(
+            resumed.actor.state_dict()[key], value
+        )
+
+
+def test_selection_needs_a_function_and_a_positive_period(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="select_every"):
+        run(tmp_path / "a", select_every=2)
+    with pytest.raises(ValueError, match="select_every"):
+        run(tmp_path / "b", select=lambda actor: 0.0)

@@ -13,6 +13,7 @@ called it writes the artifact.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -62,6 +63,8 @@ UPDATE_COLUMNS = (
     "time/rollout_share",
     "env_steps",
 )
+SELECT_COLUMNS = ("select/R",)
+"""Logged by a run with selection (:func:`train`'s ``select``): the actor's score, where taken."""
 
 
 def clipped_surrogate(
@@ -450,6 +453,8 @@ def train(
     resume: bool = False,
     progress: bool = True,
     init_actor: dict[str, torch.Tensor] | None = None,
+    select: Callable[[GaussianActor], float] | None = None,
+    select_every: int = 0,
 ) -> MAPPO:
     """Train to ``config.total_env_steps``; return the learner (the caller saves the actor).
 
@@ -463,7 +468,14 @@ def train(
         resume: continue from the newest checkpoint in ``run_dir`` (bit-identical on CPU);
             without it a directory that holds a run is refused (TrainingError).
         init_actor: actor weights to start from (fine-tuning); ignored when resuming.
+        select: with ``select_every`` > 0, a score of the actor (higher is better) taken every
+            ``select_every`` iterations and after the last (logged as ``select/R``); the
+            learner returned then holds the best-scoring actor instead of the last. It must
+            not draw on the training's RNGs, so the training itself is the same with or
+            without it.
     """
+    if select_every < 0 or (select_every > 0) != (select is not None):
+        raise ValueError(f"select_every={select_every}: > 0 with a select function, else 0")
     env = FMAEnv(
         env_config,
         num_envs=config.num_envs,
@@ -488,7 +500,7 @@ def train(
     run = Run(
         run_dir,
         run_meta,
-        EPISODE_COLUMNS + UPDATE_COLUMNS,
+        EPISODE_COLUMNS + UPDATE_COLUMNS + (SELECT_COLUMNS if select_every else ()),
         total,
         resume=resume,
         progress=progress,
@@ -497,9 +509,12 @@ def train(
         checkpoint_every=config.checkpoint_every,
         keep_checkpoints=config.keep_checkpoints,
     )
+    best: dict[str, Any] = {"score": torch.tensor(-math.inf, dtype=torch.float64), "actor": {}}
     if run.restored is not None:
         tree = run.restored
         learner.load_tree(tree["learner"])
+        if select_every:
+            best = tree["select"]
         env.state = FMAState(**{k: v.to(env.device) for k, v in tree["env_state"].items()})
         env.obs = observe(env.config, env.tables, env.state)
         env.generator.set_state(tree["env_rng"])
@@ -511,12 +526,13 @@ def train(
                 learner.actor.log_std.fill_(config.init_log_std)
 
     def state() -> dict[str, Any]:
-        return {
+        tree = {
             "learner": learner.state_tree(),
             "env_state": dataclasses.asdict(env.state),
             "env_rng": env.generator.get_state(),
             "partial": partial.clone(),
         }
+        return tree | ({"select": best} if select_every else {})
 
     with run:
         while not run.finished:
@@ -532,6 +548,17 @@ def train(
                 "time/rollout_share": (collected - start) / elapsed,
                 "env_steps": (run.step + 1) * config.steps_per_iteration,
             }
+            if select is not None and ((run.step + 1) % select_every == 0 or run.step + 1 == total):
+                score = float(select(learner.actor))
+                metrics["select/R"] = score
+                if score > float(best["score"]):
+                    weights = learner.actor.state_dict()
+                    best = {
+                        "score": torch.tensor(score, dtype=torch.float64),
+                        "actor": {k: v.detach().clone() for k, v in weights.items()},
+                    }
             postfix = {"R": f"{metrics['episode/R']:.1f}"} if "episode/R" in metrics else None
             run.advance(metrics, state=state, postfix=postfix)
+    if select_every:
+        learner.actor.load_state_dict(best["actor"])
     return learner

@@ -20,8 +20,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import torch
 
 from iamappo.common.artifact import (
     WEIGHTS,
@@ -35,6 +38,8 @@ from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
+from iamappo.env.fma import FMAEnv
+from iamappo.hierarchy.rollout import actor_policy, rollout
 from iamappo.hierarchy.rules import CentralRule, DivisionRule, LearnedRule
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.trainer import RewardFn, Task, attracted_reward, term_reward
@@ -76,11 +81,41 @@ class FinetuneConfig(ConfigBase):
     """Weight of R_at in ``R+R_at``."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=_default_mappo)
     """The trainer's hyperparameters (defaults: fine-tuning's, see docs/assumptions.md)."""
+    select_every: int = 0
+    """Every this many iterations, and after the last, score the actor on ``select_episodes``
+    episodes of its own task (the frozen rule, R(t), mean actions; seeds
+    :data:`SELECT_SEED` + ``mappo.seed``, never an evaluation's) and keep the best-scoring
+    one as the artifact. 0: the last iterate, as trained."""
+    select_episodes: int = 64
+    """Episodes of each score of ``select_every``."""
 
     def validate(self) -> None:
         self.need(self.rule in RULES, "rule", f"must be one of {list(RULES)}")
         self.need(self.reward in AT_REWARDS, "reward", f"must be one of {list(AT_REWARDS)}")
         self.need(self.w_at >= 0, "w_at", "must be >= 0")
+        self.need(self.select_every >= 0, "select_every", "must be >= 0 (0: no selection)")
+        self.need(self.select_episodes >= 1, "select_episodes", "must be >= 1")
+
+
+SELECT_SEED = 777_000
+"""Selection episodes (``FinetuneConfig.select_every``) use seed ``SELECT_SEED + mappo.seed``:
+neither a training env's seed nor an evaluation's (``12345 + seed``)."""
+
+
+def selection_score(
+    env_config: FMAConfig, rule: DivisionRule, episodes: int, seed: int, device: str = "cpu"
+) -> Callable[[GaussianActor], float]:
+    """``score(actor)``: the mean R(t) per episode of ``actor``'s mean actions under ``rule``
+    on ``episodes`` episodes of seed ``seed``, the same episodes at every call. It draws on no
+    RNG but its own env's."""
+    env = FMAEnv(env_config, num_envs=episodes, device=device, seed=seed)
+
+    def score(actor: GaussianActor) -> float:
+        with torch.no_grad():
+            episode = rollout(env, actor_policy(actor, "mean"), rule, seed=seed)
+        return float(episode.return_of("R").mean())
+
+    return score
 
 
 def at_reward(reward: str, w_at: float = 1.0) -> RewardFn:
@@ -135,6 +170,13 @@ def train(
         "env": env_config,
         "upstream": upstream,
     }
+    select = None
+    if config.select_every:  # a rule of its own: the training's is left as it is
+        own_rule = frozen_rule(config.rule, distill_dir, imitate_dir, config.mappo.device)[0]
+        seed = SELECT_SEED + config.mappo.seed
+        select = selection_score(
+            env_config, own_rule, config.select_episodes, seed, config.mappo.device
+        )
     learner = train_mappo(
         env_config,
         mappo,
@@ -144,6 +186,8 @@ def train(
         resume=resume,
         progress=progress,
         init_actor=student.state_dict(),
+        select=select,
+        select_every=config.select_every,
     )
     write_artifact(
         out,
