@@ -167,7 +167,9 @@ def test_selection_keeps_the_actor_that_scores_best_on_its_own_episodes(tmp_path
     assert torch.equal(torch.get_rng_state(), state)  # and no draw on torch's own RNG
     rows = read_csv(tmp_path / "chosen" / "metrics.csv")
     assert len(rows["select/R"]) == TINY.num_iterations  # one score after every iteration
-    assert first == max(rows["select/R"])
+    selected = read_artifact(out).info["selected"]
+    assert first == selected["score"] >= max(rows["select/R"])
+    assert 0 <= selected["step"] <= TINY.num_iterations
     # the training is the same run: its last iterate is the unselected artifact
     assert rows["loss/policy"] == read_csv(tmp_path / "last" / "metrics.csv")["loss/policy"]
     assert score(finetune.load(last, student, rule="ce")[0]) == rows["select/R"][-1]

@@ -430,45 +430,49 @@ def test_selection_returns_the_best_scored_actor_and_leaves_the_training_as_it_w
     tmp_path: Path,
 ) -> None:
     plain = run(tmp_path / "plain")  # 4 iterations
-    select, seen = _scored([-3.0, -1.0, -2.0])
+    select, seen = _scored([-5.0, -3.0, -1.0, -2.0])
     chosen = run(tmp_path / "chosen", select=select, select_every=2)
-    # scored after iterations 2 and 4 (the last), so a third score is never asked for
-    assert len(seen) == 2
+    # scored at the start, after iteration 2 and after 4 (the last): a fourth is never asked for
+    assert len(seen) == 3
     rows = read_csv(tmp_path / "chosen" / "metrics.csv")
     assert rows["select/R"][1] == -3.0 and rows["select/R"][3] == -1.0
     assert math.isnan(rows["select/R"][0]) and math.isnan(rows["select/R"][2])
     # the best score came last: the returned actor is the last iterate, the same as unselected
-    assert all(torch.equal(v, plain.actor.state_dict()[k]) for k, v in seen[1].items())
-    assert all(torch.equal(v, seen[1][k]) for k, v in chosen.actor.state_dict().items())
+    assert chosen.selected == {"step": 4, "score": -1.0}
+    assert all(torch.equal(v, plain.actor.state_dict()[k]) for k, v in seen[2].items())
+    assert all(torch.equal(v, seen[2][k]) for k, v in chosen.actor.state_dict().items())
     assert rows["loss/policy"] == read_csv(tmp_path / "plain" / "metrics.csv")["loss/policy"]
-    select, seen = _scored([-1.0, -3.0])
-    earlier = run(tmp_path / "earlier", select=select, select_every=2)
-    assert all(torch.equal(v, seen[0][k]) for k, v in earlier.actor.state_dict().items())
-    assert not all(torch.equal(v, seen[1][k]) for k, v in earlier.actor.state_dict().items())
-    assert all(
-        torch.equal(v, plain.critic.state_dict()[k]) for k, v in earlier.critic.state_dict().items()
-    )
+    for scores, step in (([-5.0, -1.0, -3.0], 2), ([0.0, -1.0, -3.0], 0)):
+        select, seen = _scored(scores)
+        picked = run(tmp_path / f"picked{step}", select=select, select_every=2)
+        assert picked.selected == {"step": step, "score": max(scores)}
+        weights = picked.actor.state_dict()
+        assert all(torch.equal(v, seen[step // 2][k]) for k, v in weights.items())
+        assert not all(torch.equal(v, seen[2][k]) for k, v in weights.items())
+        critic = picked.critic.state_dict()  # the critic trained on, as without selection
+        assert all(torch.equal(v, critic[k]) for k, v in plain.critic.state_dict().items())
 
 
 def test_selection_survives_a_crash_and_a_resume(tmp_path: Path) -> None:
-    select, seen = _scored([-1.0, -5.0, -4.0, -2.0])
+    select, seen = _scored([-6.0, -1.0, -5.0, -4.0, -2.0])
     whole = run(tmp_path / "whole", select=select, select_every=1)
-    scores = iter([-1.0, -5.0])
+    scores = iter([-6.0, -1.0, -5.0])
 
-    def crash_on_the_third(actor) -> float:
+    def crash_on_the_fourth(actor) -> float:
         value = next(scores, None)
         if value is None:
             raise RuntimeError("killed")
         return value
 
-    with pytest.raises(RuntimeError, match="killed"):
-        run(tmp_path / "resumed", select=crash_on_the_third, select_every=1)
-    rest = iter([-4.0, -2.0])
+    with pytest.raises(RuntimeError, match="killed"):  # in iteration 3, after checkpoint 2
+        run(tmp_path / "resumed", select=crash_on_the_fourth, select_every=1)
+    rest = iter([-4.0, -2.0])  # a resumed run does not score its start again
     resumed = run(
         tmp_path / "resumed", select=lambda actor: next(rest), select_every=1, resume=True
     )
-    for key, value in whole.actor.state_dict().items():  # the first, best-scored, in both
-        assert torch.equal(value, seen[0][key]) and torch.equal(
+    assert whole.selected == resumed.selected == {"step": 1, "score": -1.0}
+    for key, value in whole.actor.state_dict().items():  # iteration 1's, in both
+        assert torch.equal(value, seen[1][key]) and torch.equal(
             resumed.actor.state_dict()[key], value
         )
 

@@ -13,7 +13,6 @@ called it writes the artifact.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -200,6 +199,7 @@ class MAPPO:
         )
         self.action_rng = torch.Generator(dev).manual_seed(config.seed + 1)
         self.minibatch_rng = torch.Generator("cpu").manual_seed(config.seed + 2)
+        self.selected: dict[str, int | float] | None = None  # set by train's selection
 
     def values(self, state: torch.Tensor) -> torch.Tensor:
         """Denormalised V(s) ``[...]``."""
@@ -468,11 +468,12 @@ def train(
         resume: continue from the newest checkpoint in ``run_dir`` (bit-identical on CPU);
             without it a directory that holds a run is refused (TrainingError).
         init_actor: actor weights to start from (fine-tuning); ignored when resuming.
-        select: with ``select_every`` > 0, a score of the actor (higher is better) taken every
-            ``select_every`` iterations and after the last (logged as ``select/R``); the
-            learner returned then holds the best-scoring actor instead of the last. It must
-            not draw on the training's RNGs, so the training itself is the same with or
-            without it.
+        select: with ``select_every`` > 0, a score of the actor (higher is better) taken
+            before the first iteration, every ``select_every`` iterations and after the last
+            (logged as ``select/R``); the learner returned then holds the best-scoring actor
+            instead of the last, and ``learner.selected`` says which (``{"step", "score"}``,
+            step 0: the actor it started from). It must not draw on the training's RNGs, so
+            the training itself is the same with or without it.
     """
     if select_every < 0 or (select_every > 0) != (select is not None):
         raise ValueError(f"select_every={select_every}: > 0 with a select function, else 0")
@@ -509,12 +510,9 @@ def train(
         checkpoint_every=config.checkpoint_every,
         keep_checkpoints=config.keep_checkpoints,
     )
-    best: dict[str, Any] = {"score": torch.tensor(-math.inf, dtype=torch.float64), "actor": {}}
     if run.restored is not None:
         tree = run.restored
         learner.load_tree(tree["learner"])
-        if select_every:
-            best = tree["select"]
         env.state = FMAState(**{k: v.to(env.device) for k, v in tree["env_state"].items()})
         env.obs = observe(env.config, env.tables, env.state)
         env.generator.set_state(tree["env_rng"])
@@ -524,6 +522,18 @@ def train(
         if not config.learn_std:
             with torch.no_grad():
                 learner.actor.log_std.fill_(config.init_log_std)
+
+    def scored(step: int) -> dict[str, Any]:
+        weights = learner.actor.state_dict()
+        return {
+            "score": torch.tensor(float(select(learner.actor)), dtype=torch.float64),
+            "step": torch.tensor(step),
+            "actor": {k: v.detach().clone() for k, v in weights.items()},
+        }
+
+    best: dict[str, Any] = {}
+    if select is not None:
+        best = run.restored["select"] if run.restored is not None else scored(0)
 
     def state() -> dict[str, Any]:
         tree = {
@@ -549,16 +559,13 @@ def train(
                 "env_steps": (run.step + 1) * config.steps_per_iteration,
             }
             if select is not None and ((run.step + 1) % select_every == 0 or run.step + 1 == total):
-                score = float(select(learner.actor))
-                metrics["select/R"] = score
-                if score > float(best["score"]):
-                    weights = learner.actor.state_dict()
-                    best = {
-                        "score": torch.tensor(score, dtype=torch.float64),
-                        "actor": {k: v.detach().clone() for k, v in weights.items()},
-                    }
+                now = scored(run.step + 1)
+                metrics["select/R"] = float(now["score"])
+                if now["score"] > best["score"]:
+                    best = now
             postfix = {"R": f"{metrics['episode/R']:.1f}"} if "episode/R" in metrics else None
             run.advance(metrics, state=state, postfix=postfix)
-    if select_every:
+    if select is not None:
         learner.actor.load_state_dict(best["actor"])
+        learner.selected = {"step": int(best["step"]), "score": float(best["score"])}
     return learner

@@ -82,10 +82,11 @@ class FinetuneConfig(ConfigBase):
     mappo: MAPPOConfig = dataclasses.field(default_factory=_default_mappo)
     """The trainer's hyperparameters (defaults: fine-tuning's, see docs/assumptions.md)."""
     select_every: int = 0
-    """Every this many iterations, and after the last, score the actor on ``select_episodes``
-    episodes of its own task (the frozen rule, R(t), mean actions; seeds
-    :data:`SELECT_SEED` + ``mappo.seed``, never an evaluation's) and keep the best-scoring
-    one as the artifact. 0: the last iterate, as trained."""
+    """Before the first iteration, every this many, and after the last, score the actor on
+    ``select_episodes`` episodes of its own task (the frozen rule, R(t), mean actions; seeds
+    :data:`SELECT_SEED` + ``mappo.seed``, never an evaluation's) and keep the best-scoring one
+    (pi_s itself, if no iterate beats it) as the artifact; its record's ``info.selected`` says
+    which. 0: the last iterate, as trained."""
     select_episodes: int = 64
     """Episodes of each score of ``select_every``."""
 
@@ -198,6 +199,7 @@ def train(
         upstream=upstream,
         env=env_config.to_dict(),
         network=learner.actor.spec(),
+        info=None if learner.selected is None else {"selected": learner.selected},
     )
     return out
 
