@@ -45,9 +45,16 @@ def test_the_shipped_numbers_are_what_the_shipped_policies_score() -> None:
         episodes=shipped["episodes"],
         seed=shipped["seed"],
     ).to_dict()
+    # bit for bit on the machine kind that made them; on another CPU the floating point differs
+    # in the last digits and some of the 600 episodes go another way (docs/training.md), so the
+    # numbers must agree within half their 95 % CI: another policy or other episodes are far
+    # outside it (IL against IA: 363 against a half-CI of 43)
     for name in ("CE", "IA"):
-        for key in ("R_per_episode", "collisions", "comm_overall_kB"):
-            assert result["methods"][name][key] == shipped["methods"][name][key], (name, key)
+        got, want = result["methods"][name], shipped["methods"][name]
+        half_ci = 0.5 * want["R_per_episode_ci95"]
+        assert abs(got["R_per_episode"] - want["R_per_episode"]) <= half_ci, name
+        assert got["collisions"] == pytest.approx(want["collisions"], rel=0.1), name
+        assert got["comm_overall_kB"] == pytest.approx(want["comm_overall_kB"], rel=0.01), name
 
 
 def test_evaluate_and_render_pretrained_from_the_command_line(tmp_path: Path, capsys) -> None:
