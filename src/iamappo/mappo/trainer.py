@@ -501,7 +501,7 @@ def train(
     run = Run(
         run_dir,
         run_meta,
-        EPISODE_COLUMNS + UPDATE_COLUMNS + (SELECT_COLUMNS if select_every else ()),
+        EPISODE_COLUMNS + UPDATE_COLUMNS + (SELECT_COLUMNS if select is not None else ()),
         total,
         resume=resume,
         progress=progress,
@@ -542,7 +542,7 @@ def train(
             "env_rng": env.generator.get_state(),
             "partial": partial.clone(),
         }
-        return tree | ({"select": best} if select_every else {})
+        return tree | ({"select": best} if select is not None else {})
 
     with run:
         while not run.finished:

@@ -24,8 +24,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from iamappo.common.artifact import (
     WEIGHTS,
     Artifact,
@@ -38,8 +36,7 @@ from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
-from iamappo.env.fma import FMAEnv
-from iamappo.hierarchy.rollout import actor_policy, rollout
+from iamappo.hierarchy.rollout import actor_policy, evaluate_policy
 from iamappo.hierarchy.rules import CentralRule, DivisionRule, LearnedRule
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.trainer import RewardFn, Task, attracted_reward, term_reward
@@ -109,12 +106,10 @@ def selection_score(
     """``score(actor)``: the mean R(t) per episode of ``actor``'s mean actions under ``rule``
     on ``episodes`` episodes of seed ``seed``, the same episodes at every call. It draws on no
     RNG but its own env's."""
-    env = FMAEnv(env_config, num_envs=episodes, device=device, seed=seed)
 
     def score(actor: GaussianActor) -> float:
-        with torch.no_grad():
-            episode = rollout(env, actor_policy(actor, "mean"), rule, seed=seed)
-        return float(episode.return_of("R").mean())
+        policy = actor_policy(actor, "mean")
+        return evaluate_policy(env_config, policy, rule, episodes, seed, device)["R"]
 
     return score
 
