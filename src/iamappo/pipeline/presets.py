@@ -20,6 +20,10 @@ ONE_THREAD = 1.2
 """Training on one torch thread is this much slower than on two (env-steps per second at the
 paper's batch, 2,170 against 2,600 on the 2-core machine; docs/benchmarks.md)."""
 
+SELECT_EVERY = 20
+"""The presets' fine-tuning keeps the best of pi_s, every 20th iterate and the last, scored on
+the mean action (FinetuneConfig.select_every; docs/assumptions.md, "Alternative training")."""
+
 EVAL_SEED = 12345
 """Evaluation episodes use seed 12345 + the run's seed: never a training seed."""
 
@@ -147,8 +151,8 @@ def _preset(
         teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4, starts="scripted"),
         distill=distill,
         imitate=imitate,
-        finetune_ce=FinetuneConfig(rule="ce", mappo=tuned),
-        finetune_il=FinetuneConfig(rule="il", mappo=tuned),
+        finetune_ce=FinetuneConfig(rule="ce", mappo=tuned, select_every=SELECT_EVERY),
+        finetune_il=FinetuneConfig(rule="il", mappo=tuned, select_every=SELECT_EVERY),
         episodes=episodes,
         seconds=seconds,
     )

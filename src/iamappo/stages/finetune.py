@@ -19,7 +19,6 @@ or R_at alone.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -49,13 +48,13 @@ AT_REWARDS = ("R+R_at", "R_at")
 
 
 def _default_mappo() -> MAPPOConfig:
-    # pi_s's input statistics stay as distilled, and the std is held small: see
-    # docs/assumptions.md, "Alternative training"
+    # pi_s's input statistics stay as distilled, and the std is held at 0.1 (its log to the six
+    # decimals it was measured with): see docs/assumptions.md, "Alternative training"
     return MAPPOConfig(
         total_env_steps=500_000,
         update_obs_norm=False,
         learn_std=False,
-        init_log_std=math.log(0.3),
+        init_log_std=-2.302585,
     )
 
 
