@@ -244,7 +244,10 @@ PRESETS: dict[str, Preset] = {
             inputs="relative",
         ),
         imitate=ImitateConfig(episodes=128, epochs=20, dagger_rounds=2, dagger_episodes=32),
-        finetune_mappo={"total_env_steps": 200_000},
+        # a std of 0.3, not fine-tuning's 0.1: in 200k env-steps it repairs a student that
+        # leaves the area, which 0.1 does not (docs/assumptions.md, "exploration, judged by the
+        # mean action")
+        finetune_mappo={"total_env_steps": 200_000, "init_log_std": math.log(0.3)},
         episodes=300,
         seconds=_seconds(143, 171, 64, 22, 74, 80, 31, 18),
     ),
