@@ -24,6 +24,11 @@ SELECT_EVERY = 20
 """The presets' fine-tuning keeps the best of pi_s, every 20th iterate and the last, scored on
 the mean action (FinetuneConfig.select_every; docs/assumptions.md, "Alternative training")."""
 
+SELECT_EPISODES = 256
+"""Episodes of each of those scores (FinetuneConfig.select_episodes). Against 64, the same
+training kept a better iterate on 3 of 5 seeds and a worse one on 1, for AT and for IA alike
+(docs/results.md, "Selection on 256 episodes")."""
+
 EVAL_SEED = 12345
 """Evaluation episodes use seed 12345 + the run's seed: never a training seed."""
 
@@ -151,8 +156,18 @@ def _preset(
         teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4, starts="scripted"),
         distill=distill,
         imitate=imitate,
-        finetune_ce=FinetuneConfig(rule="ce", mappo=tuned, select_every=SELECT_EVERY),
-        finetune_il=FinetuneConfig(rule="il", mappo=tuned, select_every=SELECT_EVERY),
+        finetune_ce=FinetuneConfig(
+            rule="ce",
+            mappo=tuned,
+            select_every=SELECT_EVERY,
+            select_episodes=SELECT_EPISODES,
+        ),
+        finetune_il=FinetuneConfig(
+            rule="il",
+            mappo=tuned,
+            select_every=SELECT_EVERY,
+            select_episodes=SELECT_EPISODES,
+        ),
         episodes=episodes,
         seconds=seconds,
     )
