@@ -143,6 +143,7 @@ def _preset(
     seconds: dict[str, float],
 ) -> Preset:
     tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
+    finetune = {"mappo": tuned, "select_every": SELECT_EVERY, "select_episodes": SELECT_EPISODES}
     return Preset(
         name=name,
         teacher8=TeacherConfig(
@@ -156,18 +157,8 @@ def _preset(
         teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4, starts="scripted"),
         distill=distill,
         imitate=imitate,
-        finetune_ce=FinetuneConfig(
-            rule="ce",
-            mappo=tuned,
-            select_every=SELECT_EVERY,
-            select_episodes=SELECT_EPISODES,
-        ),
-        finetune_il=FinetuneConfig(
-            rule="il",
-            mappo=tuned,
-            select_every=SELECT_EVERY,
-            select_episodes=SELECT_EPISODES,
-        ),
+        finetune_ce=FinetuneConfig(rule="ce", **finetune),
+        finetune_il=FinetuneConfig(rule="il", **finetune),
         episodes=episodes,
         seconds=seconds,
     )
