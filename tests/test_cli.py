@@ -343,6 +343,29 @@ def test_evaluate_prints_a_compact_table_and_writes_every_field(smoke, tmp_path,
     assert set(doc["methods"]) == {"CE", "IA"} and "disconnections" in doc["methods"]["CE"]
 
 
+def test_evaluate_of_a_run_without_fine_tuning_skips_only_at_and_ia(
+    smoke, tmp_path, capsys
+) -> None:
+    partial = tmp_path / "run"
+    for stage in ("distill", "imitate"):
+        shutil.copytree(smoke[0] / stage, partial / stage)
+    out = tmp_path / "ev"
+    rc, printed, _ = run(
+        ["evaluate", "--run", str(partial), "--episodes", "2", "--out", str(out)], capsys
+    )
+    assert rc == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert set(doc["methods"]) == set(METHODS) - {"AT", "IA"}
+    assert doc["artifacts"]["finetune_ce"] is None and doc["artifacts"]["imitate"] is not None
+    for name, stage in (("AT", "finetune_ce"), ("IA", "finetune_il")):
+        assert f"skipped {name}: method {name} needs the {stage} artifact" in printed
+        assert f"its {stage} stage" in printed
+    rc, _, err = run(
+        ["evaluate", "--run", str(partial), "--methods", "AT", "--out", str(out)], capsys
+    )
+    assert rc != 0 and "no method could be evaluated" in err
+
+
 def test_render_says_what_it_drew(smoke, tmp_path, capsys) -> None:
     gif = tmp_path / "ia.gif"
     rc, out, _ = run(

@@ -74,9 +74,18 @@ class Artifacts:
 
     @classmethod
     def in_run(cls, root: str | Path) -> Artifacts:
-        """The artifacts of a directory laid out as a reproduce run (one dir per stage)."""
+        """The artifacts of a directory laid out as a reproduce run (one dir per stage).
+
+        A stage other than ``distill`` whose directory the run lacks (a run stopped before it,
+        or a sweep cell of distillation only) is None, so the methods that need it are refused
+        or skipped by name while the others still evaluate."""
         root = Path(root)
-        return cls(root / "distill", root / "imitate", root / "finetune_ce", root / "finetune_il")
+        optional = {
+            f.name: root / f.name if (root / f.name).is_dir() else None
+            for f in dataclasses.fields(cls)
+            if f.name != "distill"
+        }
+        return cls(root / "distill", **optional)
 
     def given(self) -> dict[str, Path | None]:
         """Every field by name, None where not given."""
@@ -106,7 +115,10 @@ def build(
     )
     for field in needed:
         if getattr(artifacts, field) is None:
-            raise ConfigError(f"method {m.name} needs the {field} artifact (Artifacts.{field})")
+            raise ConfigError(
+                f"method {m.name} needs the {field} artifact (Artifacts.{field}; in a run "
+                f"directory, its {field} stage: run it with `iamappo reproduce`)"
+            )
     if m.rule == "il":
         pi_f, _ = imitate.load(artifacts.imitate, artifacts.distill, device=device)
         rule: DivisionRule = LearnedRule(pi_f)
