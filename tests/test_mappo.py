@@ -78,6 +78,36 @@ def test_truncation_bootstraps_from_the_final_state_not_the_reset_one(credit: st
         torch.testing.assert_close(rollout.next_value[2, :6], learner.values(rollout.state[3])[:6])
 
 
+def test_the_critic_sees_the_patterns_of_the_step_with_critic_pattern() -> None:
+    config = dataclasses.replace(TINY, num_envs=8, critic_pattern=True)
+    n = ENV.num_agents
+    half = torch.tensor([8] * (n // 2) + [4] * (n // 2))
+
+    def division(env: FMAEnv) -> torch.Tensor:  # F8 at even steps, half the agents F4 at odd
+        odd = (env.state.t % 2 == 1).unsqueeze(-1)
+        return torch.where(odd, half.expand(env.num_envs, n), torch.full((env.num_envs, n), 8))
+
+    env = FMAEnv(ENV, num_envs=8, seed=0)
+    env.state.t = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, n, config)
+    rollout, finished = collect_rollout(env, learner, Task(division=division), steps=8)
+    assert rollout.state.shape[-1] == ENV.state_dim + n
+    t = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    for k in range(8):  # the step's own pattern, over N, after s
+        odd = ((t + k) % ENV.episode_length % 2 == 1).unsqueeze(-1)
+        want = torch.where(odd, half / n, torch.ones(n))
+        torch.testing.assert_close(rollout.state[k, :, ENV.state_dim :], want)
+    # an episode's final state: V of s with the pattern held in its last step (env 0: step 5)
+    final = finished[-1][1]
+    seen = learner.critic_input(observe(ENV, env.tables, final).state, final.pattern)
+    assert torch.equal(final.pattern[0], half)
+    with torch.no_grad():
+        torch.testing.assert_close(rollout.next_value[5, :2], learner.values(seen)[:2])
+    without = MAPPO(ENV.team_obs_dim, ENV.state_dim, n, TINY)
+    state = torch.randn(3, ENV.state_dim)
+    assert torch.equal(without.critic_input(state, half.expand(3, n)), state)
+
+
 def test_ratio_is_one_on_the_first_minibatch_of_the_first_epoch() -> None:
     config = dataclasses.replace(TINY, update_epochs=1, num_minibatches=1)
     env = FMAEnv(ENV, num_envs=4, seed=0)

@@ -74,6 +74,19 @@ def test_networks_take_their_inputs_through_the_transform(inputs: str) -> None:
         GaussianActor(env.team_obs_dim, 2, (8,), init_log_std=0.0, inputs="polar")
 
 
+def test_the_critic_passes_its_extra_floats_through_the_relative_transform() -> None:
+    env = FMAConfig()
+    n = env.num_agents
+    critic = Critic(env.state_dim + n, (8,), inputs="relative", extra_dim=n)
+    state = torch.randn(5, env.state_dim)
+    extra = torch.rand(5, n)
+    seen = critic.features(torch.cat([state, extra], -1))
+    assert torch.equal(seen, torch.cat([centred_state(state), extra], -1))
+    assert critic(torch.cat([state, extra], -1)).shape == (5,)
+    with pytest.raises(ValueError, match="extra_dim=-1"):
+        Critic(env.state_dim, (8,), extra_dim=-1)
+
+
 @pytest.mark.parametrize("features", ["o", "o+rule"])
 def test_pi_f_makes_only_the_o_i_part_of_h_i_relative(features: str) -> None:
     env = FMAEnv(FMAConfig(), num_envs=2, seed=0)

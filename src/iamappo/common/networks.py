@@ -205,21 +205,33 @@ class Critic(nn.Module):
     """V(s): ``forward(state [..., state_dim]) -> value [...]`` (or ``[..., heads]`` with
     ``heads > 1``: one value per agent) in normalised value units, on raw states (or, with
     ``inputs="relative"``, :func:`centred_state` of them) normalised by the running statistics
-    ``state_norm``."""
+    ``state_norm``. The last ``extra_dim`` floats of the state are not positions (the agents'
+    patterns, ``MAPPOConfig.critic_pattern``): they pass the transform untouched."""
 
     def __init__(
-        self, state_dim: int, hidden: Sequence[int], heads: int = 1, inputs: str = "raw"
+        self,
+        state_dim: int,
+        hidden: Sequence[int],
+        heads: int = 1,
+        inputs: str = "raw",
+        extra_dim: int = 0,
     ) -> None:
         super().__init__()
         check_inputs(inputs)
-        self.heads, self.inputs = heads, inputs
+        if not 0 <= extra_dim < state_dim:
+            raise ValueError(f"extra_dim={extra_dim}: must be >= 0 and below state_dim={state_dim}")
+        self.heads, self.inputs, self.extra_dim = heads, inputs, extra_dim
         width = state_dim + 2 if inputs == "relative" else state_dim
         self.state_norm = RunningMeanStd((width,))
         self.value = MLP(width, hidden, heads, out_gain=1.0)
 
     def features(self, state: torch.Tensor) -> torch.Tensor:
-        """What ``state_norm`` sees: ``state`` itself, or :func:`centred_state` of it."""
-        return centred_state(state) if self.inputs == "relative" else state
+        """What ``state_norm`` sees: ``state`` itself, or :func:`centred_state` of it (then the
+        ``extra_dim`` floats)."""
+        if self.inputs != "relative":
+            return state
+        cut = state.shape[-1] - self.extra_dim
+        return torch.cat([centred_state(state[..., :cut]), state[..., cut:]], -1)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         value = self.value(self.state_norm.normalize(self.features(state)))

@@ -68,6 +68,11 @@ class MAPPOConfig(ConfigBase):
     to R(t), so both optimise the paper's reward; see docs/assumptions.md."""
     value_norm: bool = True
     """Train the critic on returns normalised by their running mean and std."""
+    critic_pattern: bool = False
+    """The critic also sees each agent's pattern of the step (its formation size over N, N
+    floats after s). The division rule picks the patterns; under a learned rule (pi_f) they are
+    no simple function of s. Where the next pattern is not picked yet (the rollout's last step,
+    an episode's final state) the pattern just held stands in."""
     seed: int = 0
     """Seed of the env, the action noise and the minibatch order."""
     device: str = "cpu"

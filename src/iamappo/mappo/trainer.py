@@ -165,7 +165,7 @@ class Rollout:
     """One iteration's experience; leading axes ``[T, B]``."""
 
     obs: torch.Tensor  # [T, B, N, obs_dim] h'_i
-    state: torch.Tensor  # [T, B, state_dim] s
+    state: torch.Tensor  # [T, B, state_dim] s (then the patterns: MAPPOConfig.critic_pattern)
     action: torch.Tensor  # [T, B, N, 2] the learner's samples (a partner's steps: unplayed)
     logp: torch.Tensor  # [T, B, N] log pi_old(a | o)
     value: torch.Tensor  # [T, B, N] (agent credit) or [T, B] (team) V_old(s), normalised units
@@ -189,7 +189,10 @@ class MAPPO:
         ).to(dev)
         self.actor.log_std.requires_grad_(config.learn_std)
         heads = num_agents if config.credit == "agent" else 1
-        self.critic = Critic(state_dim, config.hidden_sizes, heads, config.inputs).to(dev)
+        extra = num_agents if config.critic_pattern else 0
+        self.critic = Critic(
+            state_dim + extra, config.hidden_sizes, heads, config.inputs, extra_dim=extra
+        ).to(dev)
         self.value_norm = RunningMeanStd().to(dev)
         self.actor_opt = torch.optim.Adam(
             self.actor.parameters(), lr=config.actor_lr, eps=1e-5, fused=True
@@ -204,6 +207,13 @@ class MAPPO:
     def values(self, state: torch.Tensor) -> torch.Tensor:
         """Denormalised V(s) ``[...]``."""
         return self.denormalize(self.critic(state))
+
+    def critic_input(self, state: torch.Tensor, pattern: torch.Tensor) -> torch.Tensor:
+        """What the critic sees: ``state [B, state_dim]``, followed by ``pattern [B, N]`` over N
+        with ``config.critic_pattern``."""
+        if not self.config.critic_pattern:
+            return state
+        return torch.cat([state, pattern.to(state.dtype) / pattern.shape[-1]], -1)
 
     def denormalize(self, value: torch.Tensor) -> torch.Tensor:
         """Critic outputs in return units (identity without value normalisation)."""
@@ -381,7 +391,7 @@ def collect_rollout(
         for _ in range(steps):
             pattern = task.division(env)
             obs = env.observe_team(pattern)[0]
-            state = env.obs.state
+            state = learner.critic_input(env.obs.state, pattern)
             action, logp = learner.actor.sample(obs, learner.action_rng)
             played = action
             if task.partner is not None:  # the record keeps the learner's own sample
@@ -401,7 +411,10 @@ def collect_rollout(
                 reward = reward.sum(-1)
             if bool(result.done.any()):
                 alive = per_env(~result.terminated, value)
-                final = learner.values(result.final_obs.state) * alive
+                final_state = learner.critic_input(
+                    result.final_obs.state, result.final_state.pattern
+                )
+                final = learner.values(final_state) * alive
                 next_value = torch.where(per_env(result.done, value), final, next_value)
                 whole = result.done if partial is None else result.done & ~partial
                 finished.append((whole, result.final_state))
@@ -420,7 +433,8 @@ def collect_rollout(
                 records[name].append(x)
         # bootstrap values of the next states inside episodes
         values = torch.stack(records["value"])
-        after = torch.cat([values[1:], learner.critic(env.obs.state)[None]])
+        last = learner.critic_input(env.obs.state, env.state.pattern)
+        after = torch.cat([values[1:], learner.critic(last)[None]])
         after = learner.denormalize(after)
         done = per_env(torch.stack(records["done"]), values)
         next_value = torch.where(done, torch.stack(records["next_value"]), after)
