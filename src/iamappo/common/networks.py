@@ -70,14 +70,21 @@ def relative_obs(obs: torch.Tensor, id_dim: int = 0) -> torch.Tensor:
     return torch.cat([own[..., 0:4], own[..., 4:6] - own[..., 0:2], slots, ident], -1)
 
 
-def centred_state(state: torch.Tensor) -> torch.Tensor:
-    """``s [..., 4 N + 4] = [(p_i, v_i) ..., p_e, v_e]`` as ``[c, (p_i - c, v_i) ..., p_e - c,
-    v_e]`` ``[..., 4 N + 6]``, with ``c`` the agents' mean position (the area's edge and the
-    pursuer are seen from the swarm, the formation from its centre)."""
-    agents = state[..., :-4].unflatten(-1, (-1, 4))  # [..., N, 4]
+def centred_state(state: torch.Tensor, extra_dim: int = 0) -> torch.Tensor:
+    """``s [..., 4 N + 4 + extra_dim] = [(p_i, v_i) ..., p_e, v_e, extra]`` as ``[c, (p_i - c,
+    v_i) ..., p_e - c, v_e, extra]`` ``[..., 4 N + 6 + extra_dim]``, with ``c`` the agents' mean
+    position (the area's edge and the pursuer are seen from the swarm, the formation from its
+    centre); the last ``extra_dim`` floats (the agents' patterns, ``MAPPOConfig.critic_pattern``)
+    pass through."""
+    body, extra = (
+        state[..., : state.shape[-1] - extra_dim],
+        state[..., state.shape[-1] - extra_dim :],
+    )
+    agents = body[..., :-4].unflatten(-1, (-1, 4))  # [..., N, 4]
     centre = agents[..., 0:2].mean(-2)  # [..., 2]
     moved = torch.cat([agents[..., 0:2] - centre.unsqueeze(-2), agents[..., 2:]], -1)
-    return torch.cat([centre, moved.flatten(-2), state[..., -4:-2] - centre, state[..., -2:]], -1)
+    pursuer = [body[..., -4:-2] - centre, body[..., -2:]]
+    return torch.cat([centre, moved.flatten(-2), *pursuer, extra], -1)
 
 
 class MLP(nn.Module):
@@ -226,12 +233,8 @@ class Critic(nn.Module):
         self.value = MLP(width, hidden, heads, out_gain=1.0)
 
     def features(self, state: torch.Tensor) -> torch.Tensor:
-        """What ``state_norm`` sees: ``state`` itself, or :func:`centred_state` of it (then the
-        ``extra_dim`` floats)."""
-        if self.inputs != "relative":
-            return state
-        cut = state.shape[-1] - self.extra_dim
-        return torch.cat([centred_state(state[..., :cut]), state[..., cut:]], -1)
+        """What ``state_norm`` sees: ``state`` itself, or :func:`centred_state` of it."""
+        return centred_state(state, self.extra_dim) if self.inputs == "relative" else state
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         value = self.value(self.state_norm.normalize(self.features(state)))
