@@ -14,8 +14,9 @@ import pytest
 import torch
 
 from iamappo.common.checkpoint import latest_checkpoint, load_checkpoint
-from iamappo.common.errors import CheckpointError, TrainingError
+from iamappo.common.errors import CheckpointError, ConfigError, TrainingError
 from iamappo.common.lock import LOCK
+from iamappo.common.networks import gaussian_kl
 from iamappo.common.runlog import read_csv
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.env.core import TERMS, observe
@@ -512,3 +513,93 @@ def test_selection_needs_a_function_and_a_positive_period(tmp_path: Path) -> Non
         run(tmp_path / "a", select_every=2)
     with pytest.raises(ValueError, match="select_every"):
         run(tmp_path / "b", select=lambda actor: 0.0)
+
+
+# ---- init_kl_coef: a KL term that keeps the policy near the actor it started from ----
+def test_the_gaussian_kl_matches_torch_distributions() -> None:
+    gen = torch.Generator().manual_seed(0)
+    mean0, mean1 = torch.randn(5, 3, 2, generator=gen), torch.randn(5, 3, 2, generator=gen)
+    log_std0, log_std1 = torch.tensor([-2.3, 0.4]), torch.tensor([-1.0, 0.1])
+    want = torch.distributions.kl_divergence(
+        torch.distributions.Normal(mean0, log_std0.exp()),
+        torch.distributions.Normal(mean1, log_std1.exp()),
+    ).sum(-1)
+    torch.testing.assert_close(gaussian_kl(mean0, log_std0, mean1, log_std1), want)
+    same = gaussian_kl(mean0, log_std0, mean0, log_std0)
+    torch.testing.assert_close(same, torch.zeros(5, 3))
+    # equal stds: ||mean0 - mean1||^2 / (2 std^2)
+    half = gaussian_kl(
+        torch.zeros(2), torch.full((2,), -1.0), torch.ones(2), torch.full((2,), -1.0)
+    )
+    torch.testing.assert_close(half, torch.tensor(2 / (2 * math.exp(-2.0))))
+
+
+def _kl_to(actor, start, obs: torch.Tensor) -> float:
+    with torch.no_grad():
+        return float(gaussian_kl(start(obs), start.log_std, actor(obs), actor.log_std).mean())
+
+
+def test_init_kl_coef_keeps_the_actor_near_the_one_it_started_from(tmp_path: Path) -> None:
+    start = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY).actor
+    with torch.no_grad():
+        start.mean.net[-1].weight.mul_(100)  # a start far from what this task's PPO learns
+    env = FMAEnv(ENV, num_envs=64, seed=1)
+    obs = env.observe_team(torch.full((64, ENV.num_agents), 8))[0]  # the task's own states
+    config = dataclasses.replace(
+        TINY, total_env_steps=400, actor_lr=3e-3, learn_std=False, update_obs_norm=False
+    )
+    drifts = {}
+    for coef in (0.0, 1.0, 100.0):
+        learner = run(
+            tmp_path / str(coef),
+            dataclasses.replace(config, init_kl_coef=coef),
+            init_actor=start.state_dict(),
+        )
+        drifts[coef] = _kl_to(learner.actor, start, obs)
+        rows = read_csv(tmp_path / str(coef) / "metrics.csv")
+        assert ("policy/kl_init" in rows) == (coef > 0)
+        if coef > 0:  # the mean of the updates' terms: > 0 once the first step moved pi
+            assert all(k > 0 for k in rows["policy/kl_init"])
+    assert drifts[0.0] > 10 * drifts[1.0] > 100 * drifts[100.0] > 0
+
+
+def test_init_kl_coef_holds_the_initial_actor_across_a_resume(tmp_path: Path) -> None:
+    start = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY).actor
+    config = dataclasses.replace(TINY, init_kl_coef=1.0)
+    whole = run(tmp_path / "whole", config, init_actor=start.state_dict())
+    calls = iter(range(3))
+
+    def crash_in_iteration_three(actor) -> float:
+        if next(calls, None) is None:
+            raise RuntimeError("killed")
+        return 0.0
+
+    with pytest.raises(RuntimeError, match="killed"):
+        run(
+            tmp_path / "resumed",
+            config,
+            init_actor=start.state_dict(),
+            select=crash_in_iteration_three,
+            select_every=1,
+        )
+    resumed = run(
+        tmp_path / "resumed",
+        config,
+        init_actor=start.state_dict(),
+        select=lambda actor: 0.0,
+        select_every=1,
+        resume=True,
+    )
+    last = load_checkpoint(latest_checkpoint(tmp_path / "resumed"))[0]["learner"]["actor"]
+    for key, value in whole.actor.state_dict().items():  # (selection keeps an earlier actor)
+        assert torch.equal(value, last[key]), key
+    assert resumed.selected == {"step": 0, "score": 0.0}
+    rows = read_csv(tmp_path / "resumed" / "metrics.csv")
+    assert rows["policy/kl_init"] == read_csv(tmp_path / "whole" / "metrics.csv")["policy/kl_init"]
+
+
+def test_init_kl_coef_needs_an_initial_actor(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"init_kl_coef=0.5 .* set init_kl_coef to 0"):
+        run(tmp_path, dataclasses.replace(TINY, init_kl_coef=0.5))
+    with pytest.raises(ConfigError, match="init_kl_coef"):
+        MAPPOConfig(init_kl_coef=-1.0)

@@ -73,6 +73,11 @@ class MAPPOConfig(ConfigBase):
     floats after s). The division rule picks the patterns; under a learned rule (pi_f) they are
     no simple function of s. Where the next pattern is not picked yet (the rollout's last step,
     an episode's final state) the pattern just held stands in."""
+    init_kl_coef: float = 0.0
+    """Weight of KL(pi_init || pi) in the actor's loss, the mean over the learner's agent-steps:
+    pi_init is the actor the run started from (``train``'s ``init_actor``; in fine-tuning,
+    pi_s), frozen, so the term keeps the policy near it. 0: no term; > 0 needs an initial
+    actor."""
     seed: int = 0
     """Seed of the env, the action noise and the minibatch order."""
     device: str = "cpu"
@@ -96,6 +101,7 @@ class MAPPOConfig(ConfigBase):
         for name in ("clip_coef", "value_clip", "actor_lr", "critic_lr", "max_grad_norm"):
             need(getattr(self, name) > 0, name, "must be > 0")
         need(self.ent_coef >= 0, "ent_coef", "must be >= 0")
+        need(self.init_kl_coef >= 0, "init_kl_coef", "must be >= 0 (0: no term)")
         need(
             abs(self.init_log_std) <= MAX_LOG_STD,
             "init_log_std",

@@ -12,6 +12,7 @@ called it writes the artifact.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from collections.abc import Callable, Mapping
@@ -21,8 +22,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from iamappo.common.errors import TrainingError
-from iamappo.common.networks import Critic, GaussianActor, RunningMeanStd
+from iamappo.common.errors import ConfigError, TrainingError
+from iamappo.common.networks import Critic, GaussianActor, RunningMeanStd, gaussian_kl
 from iamappo.common.run import Run
 from iamappo.env.config import FMAConfig
 from iamappo.env.core import EVENTS, TERMS, FMAState, RewardTerms, observe
@@ -64,6 +65,8 @@ UPDATE_COLUMNS = (
 )
 SELECT_COLUMNS = ("select/R",)
 """Logged by a run with selection (:func:`train`'s ``select``): the actor's score, where taken."""
+INIT_KL_COLUMNS = ("policy/kl_init",)
+"""Logged by a run with ``init_kl_coef`` > 0: the mean KL(pi_init || pi) of the update."""
 
 
 def clipped_surrogate(
@@ -203,6 +206,11 @@ class MAPPO:
         self.action_rng = torch.Generator(dev).manual_seed(config.seed + 1)
         self.minibatch_rng = torch.Generator("cpu").manual_seed(config.seed + 2)
         self.selected: dict[str, int | float] | None = None  # set by train's selection
+        self.init_actor: GaussianActor | None = None  # set by hold_init (init_kl_coef)
+
+    def hold_init(self) -> None:
+        """Keep a frozen copy of the actor as it is now: pi_init of ``init_kl_coef``."""
+        self.init_actor = copy.deepcopy(self.actor).requires_grad_(False)
 
     def values(self, state: torch.Tensor) -> torch.Tensor:
         """Denormalised V(s) ``[...]``."""
@@ -258,7 +266,13 @@ class MAPPO:
         adv = advantages.reshape(flat, -1)
         target = targets.reshape(flat, -1)
         size = flat // c.num_minibatches
-        stats: dict[str, list[float]] = {k: [] for k in ("pg", "v", "kl", "clip")}
+        init_mean = None
+        if c.init_kl_coef > 0:
+            if self.init_actor is None:
+                raise TrainingError("init_kl_coef > 0 needs pi_init: call hold_init first")
+            with torch.no_grad():
+                init_mean = self.init_actor(obs)
+        stats: dict[str, list[float]] = {k: [] for k in ("pg", "v", "kl", "clip", "kl_init")}
         for _ in range(c.update_epochs):
             order = torch.randperm(flat, generator=self.minibatch_rng).to(obs.device)
             for start in range(0, flat, size):
@@ -273,6 +287,7 @@ class MAPPO:
                     target[idx],
                     stats,
                     None if acts is None else acts[idx],
+                    None if init_mean is None else init_mean[idx],
                 )
         # input statistics move between iterations only, so the ratio of the first minibatch is 1
         if c.update_obs_norm:
@@ -280,8 +295,9 @@ class MAPPO:
         self.critic.state_norm.update(self.critic.features(rollout.state))
         var = returns.var()
         explained = 1.0 - (returns - old_values).var() / var if var > 0 else torch.tensor(0.0)
-        mean = {k: sum(v) / len(v) for k, v in stats.items()}
-        return {
+        mean = {k: sum(v) / len(v) for k, v in stats.items() if v}
+        extra = {"policy/kl_init": mean["kl_init"]} if "kl_init" in mean else {}
+        return extra | {
             "loss/policy": mean["pg"],
             "loss/value": mean["v"],
             "policy/entropy": float(self.actor.entropy().detach()),
@@ -303,6 +319,7 @@ class MAPPO:
         target: torch.Tensor,
         stats: dict[str, list[float]],
         acts: torch.Tensor | None = None,
+        init_mean: torch.Tensor | None = None,
     ) -> None:
         c = self.config
         # policy: clipped surrogate, each agent a sample; [M, 1] advantages (team credit) are
@@ -314,14 +331,19 @@ class MAPPO:
             own = adv.expand_as(acts)[acts]
             if own.numel() > 1:  # else nothing of the learner's to normalise by, or to learn
                 adv = (adv - own.mean()) / (own.std() + 1e-8)
-        logp = self.actor.log_prob(self.actor(obs), action)  # [M, N]
+        mean = self.actor(obs)
+        logp = self.actor.log_prob(mean, action)  # [M, N]
         logratio = logp - logp_old
         ratio = logratio.exp()
-        pg_loss = clipped_surrogate(ratio, adv, c.clip_coef)
-        if acts is not None:  # the mean over the learner's agent-steps only
-            pg_loss = pg_loss * acts * (acts.numel() / acts.sum().clamp_min(1))
-        pg = pg_loss.mean()
+        pg = learner_mean(clipped_surrogate(ratio, adv, c.clip_coef), acts)
         actor_loss = pg - c.ent_coef * self.actor.entropy()
+        kl_init = None
+        if init_mean is not None:  # KL(pi_init || pi), init_kl_coef
+            init_log_std = self.init_actor.log_std
+            kl_init = learner_mean(
+                gaussian_kl(init_mean, init_log_std, mean, self.actor.log_std), acts
+            )
+            actor_loss = actor_loss + c.init_kl_coef * kl_init
         # value: PPO2-style clipped loss in normalised units
         v = self.critic(state).reshape(v_old.shape)
         value_loss = clipped_value_loss(v, v_old, target, c.value_clip).mean()
@@ -343,6 +365,8 @@ class MAPPO:
             stats["v"].append(float(value_loss))
             stats["kl"].append(float(((ratio - 1) - logratio).mean()))
             stats["clip"].append(float(((ratio - 1).abs() > c.clip_coef).float().mean()))
+            if kl_init is not None:
+                stats["kl_init"].append(float(kl_init))
 
     def state_tree(self) -> dict[str, Any]:
         return {
@@ -366,6 +390,14 @@ class MAPPO:
         self.critic_opt.load_state_dict(tree["critic_opt"])
         self.action_rng.set_state(tree["rng"]["action"].to("cpu" if dev.type == "cpu" else dev))
         self.minibatch_rng.set_state(tree["rng"]["minibatch"])
+
+
+def learner_mean(loss: torch.Tensor, acts: torch.Tensor | None) -> torch.Tensor:
+    """The mean of ``loss [M, N]`` (or ``[M, 1]``, broadcast) over the learner's agent-steps
+    ``acts [M, N]`` (None: all of them)."""
+    if acts is None:
+        return loss.mean()
+    return (loss * acts * (acts.numel() / acts.sum().clamp_min(1))).mean()
 
 
 def per_env(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -481,7 +513,8 @@ def train(
             :class:`~iamappo.common.run.Run` takes it; a resumed run must match it.
         resume: continue from the newest checkpoint in ``run_dir`` (bit-identical on CPU);
             without it a directory that holds a run is refused (TrainingError).
-        init_actor: actor weights to start from (fine-tuning); ignored when resuming.
+        init_actor: actor weights to start from (fine-tuning); a resumed run goes on from its
+            checkpoint's, and still holds these as pi_init (``config.init_kl_coef``).
         select: with ``select_every`` > 0, a score of the actor (higher is better) taken
             before the first iteration, every ``select_every`` iterations and after the last
             (logged as ``select/R``); the learner returned then holds the best-scoring actor
@@ -491,6 +524,12 @@ def train(
     """
     if select_every < 0 or (select_every > 0) != (select is not None):
         raise ValueError(f"select_every={select_every}: > 0 with a select function, else 0")
+    if config.init_kl_coef > 0 and init_actor is None:
+        raise ConfigError(
+            f"init_kl_coef={config.init_kl_coef:g} keeps the policy near the actor it starts "
+            "from, and this run starts from none (init_actor): set init_kl_coef to 0, or "
+            "fine-tune (stage finetune) instead"
+        )
     env = FMAEnv(
         env_config,
         num_envs=config.num_envs,
@@ -515,7 +554,10 @@ def train(
     run = Run(
         run_dir,
         run_meta,
-        EPISODE_COLUMNS + UPDATE_COLUMNS + (SELECT_COLUMNS if select is not None else ()),
+        EPISODE_COLUMNS
+        + UPDATE_COLUMNS
+        + (SELECT_COLUMNS if select is not None else ())
+        + (INIT_KL_COLUMNS if config.init_kl_coef > 0 else ()),
         total,
         resume=resume,
         progress=progress,
@@ -524,6 +566,13 @@ def train(
         checkpoint_every=config.checkpoint_every,
         keep_checkpoints=config.keep_checkpoints,
     )
+    if init_actor is not None:  # a resumed run too: it is pi_init of init_kl_coef
+        learner.actor.load_state_dict(init_actor)
+        if not config.learn_std:
+            with torch.no_grad():
+                learner.actor.log_std.fill_(config.init_log_std)
+        if config.init_kl_coef > 0:
+            learner.hold_init()
     if run.restored is not None:
         tree = run.restored
         learner.load_tree(tree["learner"])
@@ -531,11 +580,6 @@ def train(
         env.obs = observe(env.config, env.tables, env.state)
         env.generator.set_state(tree["env_rng"])
         partial = tree["partial"].to(env.device)
-    elif init_actor is not None:
-        learner.actor.load_state_dict(init_actor)
-        if not config.learn_std:
-            with torch.no_grad():
-                learner.actor.log_std.fill_(config.init_log_std)
 
     def scored(step: int) -> dict[str, Any]:
         weights = learner.actor.state_dict()
