@@ -603,3 +603,27 @@ def test_init_kl_coef_needs_an_initial_actor(tmp_path: Path) -> None:
         run(tmp_path, dataclasses.replace(TINY, init_kl_coef=0.5))
     with pytest.raises(ConfigError, match="init_kl_coef"):
         MAPPOConfig(init_kl_coef=-1.0)
+
+
+def test_select_restart_goes_on_from_the_best_actor_after_a_worse_score(tmp_path: Path) -> None:
+    plain = run(tmp_path / "plain", dataclasses.replace(TINY, keep_checkpoints=10))
+    select, seen = _scored([-5.0, -1.0, -3.0, -4.0, -2.0])
+    config = dataclasses.replace(TINY, keep_checkpoints=10)
+    learner = run(tmp_path / "restart", config, select=select, select_every=1, select_restart=True)
+    assert learner.selected == {"step": 1, "score": -1.0}
+
+    def actor_at(root: Path, step: int) -> dict[str, torch.Tensor]:
+        (path,) = (root / "checkpoints").glob(f"step_*{step}")
+        return load_checkpoint(path)[0]["learner"]["actor"]
+
+    base, restart = tmp_path / "plain", tmp_path / "restart"
+    # iteration 1 scored best, and trained on as without restarts
+    assert all(torch.equal(v, actor_at(base, 1)[k]) for k, v in actor_at(restart, 1).items())
+    # iterations 2 and 3 scored worse: each is replaced by iteration 1's actor
+    for step in (2, 3):
+        assert all(torch.equal(v, seen[1][k]) for k, v in actor_at(restart, step).items())
+    # the update after a restart starts from iteration 1's actor, not from the scored iterate
+    assert not all(torch.equal(v, actor_at(base, 3)[k]) for k, v in seen[3].items())
+    assert not all(torch.equal(v, plain.actor.state_dict()[k]) for k, v in seen[4].items())
+    with pytest.raises(ValueError, match="select_restart"):
+        run(tmp_path / "none", select_restart=True)

@@ -501,6 +501,7 @@ def train(
     init_actor: dict[str, torch.Tensor] | None = None,
     select: Callable[[GaussianActor], float] | None = None,
     select_every: int = 0,
+    select_restart: bool = False,
 ) -> MAPPO:
     """Train to ``config.total_env_steps``; return the learner (the caller saves the actor).
 
@@ -521,9 +522,14 @@ def train(
             instead of the last, and ``learner.selected`` says which (``{"step", "score"}``,
             step 0: the actor it started from). It must not draw on the training's RNGs, so
             the training itself is the same with or without it.
+        select_restart: after a score below the best so far, go on training from the best
+            actor's weights (the critic and both optimisers' states go on as they are);
+            the training then depends on the scores.
     """
     if select_every < 0 or (select_every > 0) != (select is not None):
         raise ValueError(f"select_every={select_every}: > 0 with a select function, else 0")
+    if select_restart and select is None:
+        raise ValueError("select_restart needs the scores of a select function")
     if config.init_kl_coef > 0 and init_actor is None:
         raise ConfigError(
             f"init_kl_coef={config.init_kl_coef:g} keeps the policy near the actor it starts "
@@ -621,6 +627,8 @@ def train(
                 metrics["select/R"] = float(now["score"])
                 if now["score"] > best["score"]:
                     best = now
+                elif select_restart:
+                    learner.actor.load_state_dict(best["actor"])
             postfix = {"R": f"{metrics['episode/R']:.1f}"} if "episode/R" in metrics else None
             run.advance(metrics, state=state, postfix=postfix)
     if select is not None:

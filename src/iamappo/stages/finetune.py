@@ -85,6 +85,10 @@ class FinetuneConfig(ConfigBase):
     which. 0: the last iterate, as trained."""
     select_episodes: int = 64
     """Episodes of each score of ``select_every``."""
+    select_restart: bool = False
+    """With ``select_every``: after a score below the best so far, training goes on from the
+    best-scored actor (its weights; the critic and the optimisers' state go on as they are)
+    instead of the iterate just scored. False: the scores only pick the artifact."""
 
     def validate(self) -> None:
         self.need(self.rule in RULES, "rule", f"must be one of {list(RULES)}")
@@ -92,6 +96,11 @@ class FinetuneConfig(ConfigBase):
         self.need(self.w_at >= 0, "w_at", "must be >= 0")
         self.need(self.select_every >= 0, "select_every", "must be >= 0 (0: no selection)")
         self.need(self.select_episodes >= 1, "select_episodes", "must be >= 1")
+        self.need(
+            self.select_every > 0 or not self.select_restart,
+            "select_restart",
+            "needs the scores of select_every > 0 (set select_every, or select_restart=false)",
+        )
 
 
 SELECT_SEED = 777_000
@@ -183,6 +192,7 @@ def train(
         init_actor=student.state_dict(),
         select=select,
         select_every=config.select_every,
+        select_restart=config.select_restart,
     )
     write_artifact(
         out,
