@@ -186,7 +186,7 @@ def test_finetune_refuses_bad_configs(tmp_path: Path) -> None:
         FinetuneConfig(select_every=-1)
     with pytest.raises(ConfigError, match="select_episodes"):
         FinetuneConfig(select_episodes=0)
-    with pytest.raises(ConfigError, match="select_restart.*select_every > 0"):
+    with pytest.raises(ConfigError, match=r"select_restart.*select_every > 0"):
         FinetuneConfig(select_restart=True)
     with pytest.raises(ConfigError, match="unknown FinetuneConfig field"):
         FinetuneConfig.from_dict({"division": "ce"})  # renamed: rule

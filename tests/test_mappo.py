@@ -563,8 +563,33 @@ def test_init_kl_coef_keeps_the_actor_near_the_one_it_started_from(tmp_path: Pat
     assert drifts[0.0] > 10 * drifts[1.0] > 100 * drifts[100.0] > 0
 
 
+def test_the_kl_term_is_of_pi_init_to_pi_over_the_learner_agent_steps() -> None:
+    config = dataclasses.replace(TINY, init_kl_coef=1.0, actor_lr=1e-12, update_epochs=1)
+    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, config)
+    learner.hold_init()
+    actor, init = learner.actor, learner.init_actor
+    with torch.no_grad():  # pi moves off pi_init: a smaller std, means that depend on the input
+        actor.log_std.fill_(-1.0)
+        actor.mean.net[-1].weight.mul_(100)
+    rollout, _ = collect_rollout(FMAEnv(ENV, num_envs=4, seed=2), learner, TASK, steps=5)
+    rollout.acts = torch.zeros(rollout.logp.shape, dtype=torch.bool)
+    rollout.acts[..., :3] = True  # the learner's agent-steps: the same count in every minibatch
+    with torch.no_grad():
+        mean, mean_init = actor(rollout.obs), init(rollout.obs)
+        each = gaussian_kl(mean_init, init.log_std, mean, actor.log_std)
+        reverse = gaussian_kl(mean, actor.log_std, mean_init, init.log_std)
+    want = float(each[..., :3].mean())
+    got = learner.update(rollout)["policy/kl_init"]  # at lr 1e-12 the actor stays as it was
+    assert got == pytest.approx(want, rel=1e-4)
+    # the direction and the mask are told apart on these numbers
+    assert abs(float(reverse[..., :3].mean()) - want) > 0.1 * want
+    assert abs(float(each.mean()) - want) > 0.01 * want
+
+
 def test_init_kl_coef_holds_the_initial_actor_across_a_resume(tmp_path: Path) -> None:
     start = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY).actor
+    with torch.no_grad():  # not the learner's own initial actor: init_actor must be loaded
+        start.mean.net[-1].weight.mul_(100)
     config = dataclasses.replace(TINY, init_kl_coef=1.0)
     whole = run(tmp_path / "whole", config, init_actor=start.state_dict())
     calls = iter(range(3))

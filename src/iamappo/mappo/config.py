@@ -76,8 +76,10 @@ class MAPPOConfig(ConfigBase):
     init_kl_coef: float = 0.0
     """Weight of KL(pi_init || pi) in the actor's loss, the mean over the learner's agent-steps:
     pi_init is the actor the run started from (``train``'s ``init_actor``; in fine-tuning,
-    pi_s), frozen, so the term keeps the policy near it. 0: no term; > 0 needs an initial
-    actor."""
+    pi_s), frozen, with its log std set to ``init_log_std`` where ``learn_std`` is False, so
+    the term keeps the policy near it. At equal stds sigma it is ||mu - mu_init||^2 /
+    (2 sigma^2) per agent-step (50 ||mu - mu_init||^2 at fine-tuning's 0.1), so its scale
+    goes with the std. 0: no term; > 0 needs an initial actor."""
     seed: int = 0
     """Seed of the env, the action noise and the minibatch order."""
     device: str = "cpu"

@@ -515,7 +515,9 @@ def train(
         resume: continue from the newest checkpoint in ``run_dir`` (bit-identical on CPU);
             without it a directory that holds a run is refused (TrainingError).
         init_actor: actor weights to start from (fine-tuning); a resumed run goes on from its
-            checkpoint's, and still holds these as pi_init (``config.init_kl_coef``).
+            checkpoint's, and still holds these as pi_init (``config.init_kl_coef``): pass
+            the same ones (the checkpoint does not keep them; a stage's ``run_meta`` names
+            its upstream, which a resume must match).
         select: with ``select_every`` > 0, a score of the actor (higher is better) taken
             before the first iteration, every ``select_every`` iterations and after the last
             (logged as ``select/R``); the learner returned then holds the best-scoring actor
@@ -523,7 +525,8 @@ def train(
             step 0: the actor it started from). It must not draw on the training's RNGs, so
             the training itself is the same with or without it.
         select_restart: after a score below the best so far, go on training from the best
-            actor's weights (the critic and both optimisers' states go on as they are);
+            actor (its weights and input statistics; the critic and both optimisers' states
+            go on as they are);
             the training then depends on the scores.
     """
     if select_every < 0 or (select_every > 0) != (select is not None):
@@ -532,8 +535,8 @@ def train(
         raise ValueError("select_restart needs the scores of a select function")
     if config.init_kl_coef > 0 and init_actor is None:
         raise ConfigError(
-            f"init_kl_coef={config.init_kl_coef:g} keeps the policy near the actor it starts "
-            "from, and this run starts from none (init_actor): set init_kl_coef to 0, or "
+            f"init_kl_coef={config.init_kl_coef:g} needs train(init_actor=...), the pi_init "
+            "it keeps the policy near, and none was given: set init_kl_coef to 0, or "
             "fine-tune (stage finetune) instead"
         )
     env = FMAEnv(
@@ -627,7 +630,7 @@ def train(
                 metrics["select/R"] = float(now["score"])
                 if now["score"] > best["score"]:
                     best = now
-                elif select_restart:
+                elif select_restart and now["score"] < best["score"]:
                     learner.actor.load_state_dict(best["actor"])
             postfix = {"R": f"{metrics['episode/R']:.1f}"} if "episode/R" in metrics else None
             run.advance(metrics, state=state, postfix=postfix)

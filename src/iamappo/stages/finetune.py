@@ -87,7 +87,8 @@ class FinetuneConfig(ConfigBase):
     """Episodes of each score of ``select_every``."""
     select_restart: bool = False
     """With ``select_every``: after a score below the best so far, training goes on from the
-    best-scored actor (its weights; the critic and the optimisers' state go on as they are)
+    best-scored actor (its weights and input statistics; the critic and the optimisers' state
+    go on as they are)
     instead of the iterate just scored. False: the scores only pick the artifact."""
 
     def validate(self) -> None:
