@@ -113,10 +113,10 @@ def gaussian_kl(
     mean0: torch.Tensor, log_std0: torch.Tensor, mean1: torch.Tensor, log_std1: torch.Tensor
 ) -> torch.Tensor:
     """KL(N(mean0, std0^2) || N(mean1, std1^2)) of diagonal Gaussians, summed over the last
-    (action) dim: sum of log(std1 / std0) + (std0^2 + (mean0 - mean1)^2) / (2 std1^2) - 1/2."""
-    var0, var1 = (2 * log_std0).exp(), (2 * log_std1).exp()
-    terms = log_std1 - log_std0 + (var0 + (mean0 - mean1) ** 2) / (2 * var1) - 0.5
-    return terms.sum(-1)
+    (action) dim (torch's closed form, per dim)."""
+    p = torch.distributions.Normal(mean0, log_std0.exp())
+    q = torch.distributions.Normal(mean1, log_std1.exp())
+    return torch.distributions.kl_divergence(p, q).sum(-1)
 
 
 class GaussianActor(nn.Module):

@@ -272,7 +272,8 @@ class MAPPO:
                 raise TrainingError("init_kl_coef > 0 needs pi_init: call hold_init first")
             with torch.no_grad():
                 init_mean = self.init_actor(obs)
-        stats: dict[str, list[float]] = {k: [] for k in ("pg", "v", "kl", "clip", "kl_init")}
+        names = ("pg", "v", "kl", "clip") + (() if init_mean is None else ("kl_init",))
+        stats: dict[str, list[float]] = {k: [] for k in names}
         for _ in range(c.update_epochs):
             order = torch.randperm(flat, generator=self.minibatch_rng).to(obs.device)
             for start in range(0, flat, size):
@@ -295,7 +296,7 @@ class MAPPO:
         self.critic.state_norm.update(self.critic.features(rollout.state))
         var = returns.var()
         explained = 1.0 - (returns - old_values).var() / var if var > 0 else torch.tensor(0.0)
-        mean = {k: sum(v) / len(v) for k, v in stats.items() if v}
+        mean = {k: sum(v) / len(v) for k, v in stats.items()}
         extra = {"policy/kl_init": mean["kl_init"]} if "kl_init" in mean else {}
         return extra | {
             "loss/policy": mean["pg"],
@@ -526,8 +527,7 @@ def train(
             the training itself is the same with or without it.
         select_restart: after a score below the best so far, go on training from the best
             actor (its weights and input statistics; the critic and both optimisers' states
-            go on as they are);
-            the training then depends on the scores.
+            go on as they are); the training then depends on the scores.
     """
     if select_every < 0 or (select_every > 0) != (select is not None):
         raise ValueError(f"select_every={select_every}: > 0 with a select function, else 0")
