@@ -16,6 +16,7 @@ from iamappo.common.networks import GaussianActor
 from iamappo.common.runlog import read_csv
 from iamappo.env import FMAConfig, FMAEnv
 from iamappo.hierarchy.rollout import actor_policy
+from iamappo.hierarchy.rules import make_rule
 from iamappo.mappo import MAPPOConfig
 from iamappo.stages.distill import (
     DistillConfig,
@@ -81,6 +82,7 @@ def teachers(tmp_path: Path) -> dict[int, Path]:
 def test_config_errors_name_the_field() -> None:
     bad = [("capacity", 0), ("lr", 0.0), ("batch_size", 0), ("hidden_sizes", [])]
     bad += [("dagger_rounds", -1), ("dagger_rounds", 50), ("dagger_episodes", 0)]
+    bad += [("collect", "hierarchy")]
     for field, value in bad:
         with pytest.raises(ConfigError, match=rf"DistillConfig\.{field}="):
             DistillConfig(**{field: value})
@@ -146,6 +148,40 @@ def test_noisy_collection_visits_other_states_and_still_labels_with_the_mean(
         assert torch.equal(obs[:per_step], plain_obs[:per_step])  # same initial states
         assert not torch.equal(obs[per_step:], plain_obs[per_step:])  # then the noise acts
         assert torch.equal(obs, again[c].contents()[0])  # seeded
+
+
+def test_central_collection_keeps_each_agent_step_for_the_teacher_of_its_pattern(
+    tmp_path: Path,
+) -> None:
+    # the pursuer starts on either side of the rule's 2.8 m threshold: F8 and F4 steps both occur
+    env_config = ENV.replace(adversary_init_distance=(2.0, 3.6))
+    dirs = [make_teacher(tmp_path / f"t{c}", c, env=env_config, seed=c) for c in (8, 4)]
+    loaded = load_teachers(dirs)
+    memories = fill_replay(loaded, 3, 10_000, num_envs=4, seed=3, noise=0.0, collect="central")
+    # the oracle: the hierarchy played by hand, 2 teachers x 3 episodes = 6 envs in 2 batches
+    expected: dict[int, list[torch.Tensor]] = {8: [], 4: []}
+    rule = make_rule("ce")
+    env = FMAEnv(env_config, num_envs=4, seed=3)
+    for kept, seed in ((4, 3), (2, None)):  # the second batch runs on from the first's generator
+        env.reset(seed=seed)
+        for _ in range(env_config.episode_length):
+            pattern = rule(env)
+            h = env.observe_team(pattern)[0]
+            action = torch.zeros(*h.shape[:-1], 2)
+            with torch.no_grad():
+                for c, actor in loaded.actors.items():
+                    action = torch.where((pattern == c).unsqueeze(-1), actor(h), action)
+            for c in expected:
+                expected[c].append(h[:kept][pattern[:kept] == c])
+            env.step(action, pattern)
+    counts = {c: len(m) for c, m in memories.items()}
+    assert min(counts.values()) > 0  # both patterns were played
+    assert sum(counts.values()) == 6 * env_config.episode_length * env_config.num_agents
+    for c, memory in memories.items():
+        obs, action = memory.contents()
+        assert torch.equal(obs, torch.cat(expected[c]))
+        with torch.no_grad():
+            assert torch.equal(action, loaded.actors[c](obs))  # labelled by its own teacher
 
 
 def capped_is_newest(loaded: distill.Teachers) -> bool:

@@ -57,6 +57,8 @@ from iamappo.stages.teacher import TeacherDirs
 STAGE = "distill"
 BAR = 0.9
 """The student's mean R must be at least 90 % of its teacher's: R_s >= R_c / BAR (R <= 0)."""
+COLLECTIONS = ("fixed", "central")
+"""Where the teachers fill the replay memory (:attr:`DistillConfig.collect`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +66,13 @@ class DistillConfig(ConfigBase):
     """Policy distillation, eq. (distillation update); defaults are those we ship."""
 
     episodes_per_teacher: int = 384
-    """Episodes of T steps each teacher plays in its own formation to fill the replay memory."""
+    """Episodes of T steps each teacher plays to fill the replay memory (see :attr:`collect`)."""
+    collect: str = "fixed"
+    """Where the teachers play while they fill the memory and the held-out pairs
+    (:data:`COLLECTIONS`, :func:`fill_replay`): ``fixed``, each teacher in its own formation held
+    by every agent (the paper); ``central``, all teachers together under the central rule, each
+    agent-step kept for the teacher of the pattern it holds (the states of the hierarchy; the
+    presets' F8 teacher is trained there, ``TeacherConfig.division="central"``)."""
     holdout_episodes: int = 8
     """Further episodes per teacher (seed + 1), never trained on: the held-out loss."""
     num_envs: int = 64
@@ -121,6 +129,7 @@ class DistillConfig(ConfigBase):
         need(self.dagger_episodes >= 1, "dagger_episodes", "must be >= 1")
         need(self.lr > 0, "lr", "must be > 0")
         need(self.noise >= 0, "noise", "must be >= 0")
+        need(self.collect in COLLECTIONS, "collect", f"must be one of {list(COLLECTIONS)}")
         need(
             self.hidden_sizes is None
             or (len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes)),
@@ -256,48 +265,68 @@ def fill_replay(
     num_envs: int = 64,
     seed: int = 0,
     noise: float = 0.0,
+    collect: str = "fixed",
 ) -> dict[int, ReplayMemory]:
-    """Fill one :class:`ReplayMemory` per formation c with teacher c's play in fixed F_c.
+    """Fill one :class:`ReplayMemory` per formation c with the teachers' play.
 
-    Each teacher plays ``episodes`` whole episodes, ``num_envs`` at a time, on h'_i =
-    ``env.observe_team(pattern)[0]``; every agent-step stores (h'_i ``[obs_dim]``, the raw mean
-    action ``[2]``). With ``noise = 0`` the teacher acts with its mean; with ``noise > 0`` it
-    acts with mean + noise x its learned std x N(0, 1) (its own exploration, scaled), so the
-    memory also holds the states a slightly-off student drifts into, each labelled with the
-    teacher's mean (DART). The envs and the noise are seeded with ``seed`` and run on across
-    batches. Returns ``{c: memory}``.
+    ``collect="fixed"``: each teacher c plays ``episodes`` whole episodes in fixed F_c.
+    ``"central"``: the teachers play ``episodes`` episodes per teacher together under the central
+    rule pi_f*, every agent by the teacher of the pattern it holds (:func:`teachers_policy`), and
+    each agent-step goes to the memory of the pattern it holds: the hierarchy's states, where a
+    teacher trained under the central rule (``TeacherConfig.division``) learned to act.
+    Episodes run ``num_envs`` at a time, on h'_i = ``env.observe_team(pattern)[0]``; every
+    agent-step stores (h'_i ``[obs_dim]``, the raw mean action ``[2]`` of its teacher). With
+    ``noise = 0`` the teachers act with their mean; with ``noise > 0`` each agent acts with mean
+    + noise x its teacher's learned std x N(0, 1) (their own exploration, scaled), so the memory
+    also holds the states a slightly-off student drifts into, each labelled with the teacher's
+    mean (DART). The envs and the noise are seeded with ``seed`` and run on across batches.
+    Returns ``{c: memory}``.
     """
-    memories: dict[int, ReplayMemory] = {}
-    env = FMAEnv(teachers.env, num_envs=min(num_envs, episodes), device=teachers.device)
+    if collect not in COLLECTIONS:
+        raise ConfigError(f"collect={collect!r}: expected one of {list(COLLECTIONS)}")
+    memories = {
+        c: ReplayMemory(capacity, teachers.env.team_obs_dim, device=teachers.device)
+        for c in teachers.actors
+    }
+    if collect == "fixed":
+        plays = [(fixed_rule(c), {c: actor}, episodes) for c, actor in teachers.actors.items()]
+    else:
+        plays = [(make_rule("ce"), teachers.actors, episodes * len(teachers.actors))]
+    total = max(n for *_, n in plays)
+    env = FMAEnv(teachers.env, num_envs=min(num_envs, total), device=teachers.device)
     generator = torch.Generator(teachers.device).manual_seed(seed)
-    for c, actor in teachers.actors.items():
-        memory = ReplayMemory(capacity, teachers.env.team_obs_dim, device=teachers.device)
-        for start in range(0, episodes, env.num_envs):
-            kept = min(env.num_envs, episodes - start)  # the last batch may need fewer envs
-            policy = _recorder(actor, memory, kept, noise, generator)
-            rollout(env, policy, fixed_rule(c), seed=seed if start == 0 else None)
-        memories[c] = memory
+    for rule, actors, n in plays:
+        for start in range(0, n, env.num_envs):
+            kept = min(env.num_envs, n - start)  # the last batch may need fewer envs
+            policy = _recorder(actors, memories, kept, noise, generator)
+            rollout(env, policy, rule, seed=seed if start == 0 else None)
     return memories
 
 
 def _recorder(
-    actor: GaussianActor,
-    memory: ReplayMemory,
+    actors: Mapping[int, GaussianActor],
+    memories: Mapping[int, ReplayMemory],
     envs: int,
     noise: float,
     generator: torch.Generator,
 ) -> Policy:
-    """``actor`` acting (with ``noise``), storing (h'_i, its mean action) of the first ``envs``
-    envs in ``memory`` each step."""
-    mean_policy = actor_policy(actor)
+    """Every agent acting by the actor of the pattern it holds (with ``noise``), storing (h'_i,
+    that actor's mean action) of the first ``envs`` envs in the memory of its pattern each
+    step."""
 
     def recording(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
-        action = mean_policy(env, pattern)
         obs = env.observe_team(pattern)[0]
-        memory.add(obs[:envs].flatten(0, 1), action[:envs].flatten(0, 1))
+        action = actions_by_pattern(actors, obs, pattern)
+        for c, memory in memories.items():
+            held = pattern[:envs] == c
+            if c in actors and bool(held.any()):
+                memory.add(obs[:envs][held], action[:envs][held])
         if noise > 0:
             eps = torch.randn(action.shape, generator=generator, device=action.device)
-            action = action + noise * actor.log_std.detach().exp() * eps
+            std = torch.zeros_like(action)
+            for c, actor in actors.items():
+                std = torch.where((pattern == c).unsqueeze(-1), actor.log_std.detach().exp(), std)
+            action = action + noise * std * eps
         return action
 
     return recording
@@ -403,10 +432,19 @@ def train(
         config.num_envs,
         config.seed,
         config.noise,
+        config.collect,
     )
-    holdout_pairs = config.holdout_episodes * teachers.env.episode_length * teachers.env.num_agents
+    # every pair of the held-out episodes fits: under the central rule one pattern may hold all
+    played = 1 if config.collect == "fixed" else len(teachers.actors)
+    env = teachers.env
+    holdout_pairs = config.holdout_episodes * played * env.episode_length * env.num_agents
     holdout = fill_replay(
-        teachers, config.holdout_episodes, holdout_pairs, config.num_envs, config.seed + 1
+        teachers,
+        config.holdout_episodes,
+        holdout_pairs,
+        config.num_envs,
+        config.seed + 1,
+        collect=config.collect,
     )
     obs, target = (torch.cat(x) for x in zip(*(m.contents() for m in replay.values()), strict=True))
     run_meta = {
