@@ -184,6 +184,15 @@ def test_central_collection_keeps_each_agent_step_for_the_teacher_of_its_pattern
             assert torch.equal(action, loaded.actors[c](obs))  # labelled by its own teacher
 
 
+def test_a_central_collection_that_never_plays_a_pattern_is_refused(
+    teachers: dict[int, Path], tmp_path: Path
+) -> None:
+    # the pursuer starts within 1.5 m, under the rule's 2.8 m: every agent holds F4 throughout
+    config = TINY.replace(episodes_per_teacher=2, holdout_episodes=1, epochs=1, collect="central")
+    with pytest.raises(ConfigError, match=r"collect='central'.*F\[8\]"):
+        distill.train(config, teachers, tmp_path / "distill", progress=False)
+
+
 def capped_is_newest(loaded: distill.Teachers) -> bool:
     full = fill_replay(loaded, episodes=3, capacity=10_000, num_envs=4, seed=1)[8].contents()[0]
     capped = fill_replay(loaded, episodes=3, capacity=100, num_envs=4, seed=1)[8].contents()[0]

@@ -446,6 +446,14 @@ def train(
         config.seed + 1,
         collect=config.collect,
     )
+    for name, memories in (("replay memory", replay), ("held-out pairs", holdout)):
+        empty = [c for c, memory in memories.items() if len(memory) == 0]
+        if empty:  # possible under collect="central": the rule may never pick a pattern
+            raise ConfigError(
+                f"DistillConfig.collect={config.collect!r}: the {name} hold no agent-step of "
+                f"F{empty}; collect more episodes (episodes_per_teacher, holdout_episodes) or "
+                "use collect='fixed'"
+            )
     obs, target = (torch.cat(x) for x in zip(*(m.contents() for m in replay.values()), strict=True))
     run_meta = {
         "stage": STAGE,
