@@ -317,10 +317,9 @@ def _recorder(
     def recording(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
         obs = env.observe_team(pattern)[0]
         action = actions_by_pattern(actors, obs, pattern)
-        for c, memory in memories.items():
+        for c in actors:
             held = pattern[:envs] == c
-            if c in actors and bool(held.any()):
-                memory.add(obs[:envs][held], action[:envs][held])
+            memories[c].add(obs[:envs][held], action[:envs][held])
         if noise > 0:
             eps = torch.randn(action.shape, generator=generator, device=action.device)
             std = torch.zeros_like(action)
@@ -434,10 +433,12 @@ def train(
         config.noise,
         config.collect,
     )
-    # every pair of the held-out episodes fits: under the central rule one pattern may hold all
-    played = 1 if config.collect == "fixed" else len(teachers.actors)
+    # room for every agent-step of every held-out episode: under the central rule one pattern
+    # may hold them all (storage grows with what is added, not with the capacity)
     env = teachers.env
-    holdout_pairs = config.holdout_episodes * played * env.episode_length * env.num_agents
+    holdout_pairs = (
+        config.holdout_episodes * len(teachers.actors) * env.episode_length * env.num_agents
+    )
     holdout = fill_replay(
         teachers,
         config.holdout_episodes,
