@@ -8,6 +8,8 @@ import json
 import os
 import re
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -189,6 +191,29 @@ def test_bad_input_exits_2_with_one_line(argv, says, capsys, tmp_path, monkeypat
     assert (rc, out) == (2, "")
     assert err.count("\n") == 1 and err.startswith("iamappo"), err
     assert says in err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["sweep", "--preset", "smoke", "--out", "o"], "iamappo sweep needs Ray: pip install"),
+        (["aggregate", "."], "aggregating over seeds needs rliable: pip install"),
+    ],
+)
+def test_without_the_sweep_extra_sweep_and_aggregate_name_the_install(argv, says, tmp_path) -> None:
+    """A bare ``pip install -e .`` has neither Ray, rliable nor scipy (only the extras bring
+    them): the commands still end in one line that says what to install, not a traceback. A
+    fresh interpreter, so that no module the test session imported hides an import at load."""
+    for s in (0, 1):
+        (tmp_path / f"seed-{s}").mkdir()
+    blocked = "; ".join(f"sys.modules[{m!r}] = None" for m in ("ray", "rliable", "scipy"))
+    code = f"import sys; {blocked}; from iamappo.cli import main; sys.exit(main({argv!r}))"
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert says in done.stderr and "'.[sweep]'" in done.stderr
     assert not (tmp_path / "o").exists()
 
 
