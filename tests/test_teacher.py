@@ -7,11 +7,14 @@ import pytest
 import torch
 
 from iamappo.cli import main
-from iamappo.common.artifact import RECORD, WEIGHTS
+from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact
 from iamappo.common.config import load_config
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.lock import LOCK
+from iamappo.common.runlog import read_csv
 from iamappo.env import FMAConfig, FMAEnv
+from iamappo.hierarchy.rollout import SELECT_SEED, selection_score
+from iamappo.hierarchy.rules import fixed_rule, make_rule
 from iamappo.mappo import MAPPOConfig
 from iamappo.stages import teacher
 from iamappo.stages.teacher import POOL_EPISODES, TeacherConfig, training_starts
@@ -154,6 +157,52 @@ def test_a_central_teacher_learns_its_part_beside_its_partner(tmp_path: Path) ->
     with torch.no_grad():
         want = f4_actor(env.observe_team(pattern)[0])
     torch.testing.assert_close(action[pattern == 4], want[pattern == 4])
+
+
+def test_selection_keeps_the_best_scored_iterate_of_a_central_teacher(tmp_path: Path) -> None:
+    f4 = teacher.train(TINY, tmp_path / "teacher4", progress=False)
+    config = _central_f8()
+    last = teacher.train(config, tmp_path / "last", progress=False, partners=[f4])
+    chosen = config.replace(select_every=1, select_episodes=3)
+    out = teacher.train(chosen, tmp_path / "chosen", progress=False, partners=[f4])
+    partners = {4: teacher.load(f4)[0]}
+    seed = SELECT_SEED + TINY.mappo.seed
+    score = selection_score(config.env, make_rule("ce"), 3, seed, partners=partners, formation=8)
+    actor = teacher.load(out)[0]
+    state = torch.get_rng_state()
+    first = score(actor)
+    assert score(actor) == first  # the same episodes
+    assert torch.equal(torch.get_rng_state(), state)  # and no draw on torch's own RNG
+    rows = read_csv(tmp_path / "chosen" / "metrics.csv")
+    assert len(rows["select/R"]) == TINY.mappo.num_iterations  # a score after every iteration
+    selected = read_artifact(out).info["selected"]
+    assert first == selected["score"] >= max(rows["select/R"])
+    # the training is the same run: its last iterate is the unselected artifact
+    assert rows["loss/policy"] == read_csv(tmp_path / "last" / "metrics.csv")["loss/policy"]
+    assert score(teacher.load(last)[0]) == rows["select/R"][-1]
+    # the partner plays the F4 agent-steps: with the actor as its own partner, the score is
+    # that of the actor playing every agent-step
+    alone = selection_score(config.env, make_rule("ce"), 3, seed)(actor)
+    own = selection_score(config.env, make_rule("ce"), 3, seed, partners={4: actor}, formation=8)
+    assert own(actor) == alone != first
+    with pytest.raises(ValueError, match="pass the actor's formation"):
+        selection_score(config.env, make_rule("ce"), 3, seed, partners=partners)
+
+
+def test_a_fixed_teacher_is_scored_in_its_own_formation(tmp_path: Path) -> None:
+    out = teacher.train(
+        TINY.replace(select_every=1, select_episodes=3), tmp_path / "t4", progress=False
+    )
+    rows = read_csv(tmp_path / "t4" / "metrics.csv")
+    score = selection_score(TINY.env, fixed_rule(4), 3, SELECT_SEED + TINY.mappo.seed)
+    assert score(teacher.load(out)[0]) == read_artifact(out).info["selected"]["score"]
+    assert read_artifact(out).info["selected"]["score"] >= max(rows["select/R"])
+    for field, value in (("select_every", -1), ("select_episodes", 0)):
+        with pytest.raises(ConfigError, match=rf"TeacherConfig\.{field}={value}"):
+            TINY.replace(**{field: value})
+    # a record written before the option existed loads as what it was: no selection
+    old = {k: v for k, v in TINY.to_dict().items() if not k.startswith("select")}
+    assert TeacherConfig.from_dict(old).select_every == 0
 
 
 def test_partners_are_checked_before_any_training(tmp_path: Path) -> None:

@@ -180,6 +180,42 @@ def evaluate_policy(
     return summarise(rollout(env, policy, division, seed=seed))
 
 
+SELECT_SEED = 777_000
+"""Selection episodes (:func:`selection_score`, the ``select_every`` of the teacher and
+finetune stages) use seed ``SELECT_SEED + mappo.seed``: neither a training env's seed nor an
+evaluation's (``12345 + seed``)."""
+
+
+def selection_score(
+    env_config: FMAConfig,
+    rule: DivisionRule | Callable[[FMAEnv], torch.Tensor],
+    episodes: int,
+    seed: int,
+    device: str = "cpu",
+    partners: Mapping[int, GaussianActor] | None = None,
+    formation: int | None = None,
+) -> Callable[[GaussianActor], float]:
+    """``score(actor)``: the mean R(t) per episode of ``actor``'s mean actions under ``rule``
+    on ``episodes`` episodes of seed ``seed``, the same episodes at every call. With
+    ``partners`` (mean-acting actors by formation size), ``actor`` plays only the agent-steps
+    in pattern ``formation`` and the partners play the rest, as a teacher trained beside them
+    does. It draws on no RNG but its own env's."""
+    if partners and formation is None:
+        raise ValueError("partners play the other formations: pass the actor's formation")
+
+    def score(actor: GaussianActor) -> float:
+        if partners:
+            actors = {**partners, formation: actor}
+
+            def policy(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
+                return actions_by_pattern(actors, env.observe_team(pattern)[0], pattern)
+        else:
+            policy = actor_policy(actor, "mean")
+        return evaluate_policy(env_config, policy, rule, episodes, seed, device)["R"]
+
+    return score
+
+
 def heuristic_policy(env: FMAEnv, pattern: torch.Tensor) -> torch.Tensor:
     """The scripted controller of :mod:`iamappo.env.heuristic` as a :data:`Policy`."""
     return heuristic_action(env.config, env.tables, env.state, pattern)

@@ -19,7 +19,6 @@ or R_at alone.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +34,7 @@ from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
-from iamappo.hierarchy.rollout import actor_policy, evaluate_policy
+from iamappo.hierarchy.rollout import SELECT_SEED, selection_score
 from iamappo.hierarchy.rules import CentralRule, DivisionRule, LearnedRule
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.trainer import RewardFn, Task, attracted_reward, term_reward
@@ -102,25 +101,6 @@ class FinetuneConfig(ConfigBase):
             "select_restart",
             "needs the scores of select_every > 0 (set select_every, or select_restart=false)",
         )
-
-
-SELECT_SEED = 777_000
-"""Selection episodes (``FinetuneConfig.select_every``) use seed ``SELECT_SEED + mappo.seed``:
-neither a training env's seed nor an evaluation's (``12345 + seed``)."""
-
-
-def selection_score(
-    env_config: FMAConfig, rule: DivisionRule, episodes: int, seed: int, device: str = "cpu"
-) -> Callable[[GaussianActor], float]:
-    """``score(actor)``: the mean R(t) per episode of ``actor``'s mean actions under ``rule``
-    on ``episodes`` episodes of seed ``seed``, the same episodes at every call. It draws on no
-    RNG but its own env's."""
-
-    def score(actor: GaussianActor) -> float:
-        policy = actor_policy(actor, "mean")
-        return evaluate_policy(env_config, policy, rule, episodes, seed, device)["R"]
-
-    return score
 
 
 def at_reward(reward: str, w_at: float = 1.0) -> RewardFn:

@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,11 +31,13 @@ from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
 from iamappo.env.config import FMAConfig
 from iamappo.hierarchy.rollout import (
+    SELECT_SEED,
     actions_by_pattern,
     actor_policy,
     evaluate_policy,
     heuristic_policy,
     random_policy,
+    selection_score,
 )
 from iamappo.hierarchy.rules import fixed_rule, make_rule
 from iamappo.hierarchy.starts import StatePool, scripted_pool
@@ -95,12 +97,23 @@ class TeacherConfig(ConfigBase):
     """The environment the teacher is trained in."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=MAPPOConfig)
     """The trainer's hyperparameters."""
+    select_every: int = 0
+    """Before the first iteration, every this many, and after the last, score the teacher on
+    ``select_episodes`` episodes of its own task (its division, with its partners under
+    ``central``; R(t), mean actions; from the task's own initial states; seeds
+    :data:`~iamappo.hierarchy.rollout.SELECT_SEED` + ``mappo.seed``, never an evaluation's) and
+    keep the best-scoring iterate as the artifact; its record's ``info.selected`` says which.
+    0: the last iterate, as trained."""
+    select_episodes: int = 64
+    """Episodes of each score of ``select_every``."""
 
     def validate(self) -> None:
         self.need(self.reward in REWARDS, "reward", f"must be one of {sorted(REWARDS)}")
         self.need(self.starts in STARTS, "starts", f"must be one of {list(STARTS)}")
         self.need(0.0 <= self.start_share <= 1.0, "start_share", "must be in [0, 1]")
         self.need(self.division in DIVISIONS, "division", f"must be one of {list(DIVISIONS)}")
+        self.need(self.select_every >= 0, "select_every", "must be >= 0 (0: no selection)")
+        self.need(self.select_episodes >= 1, "select_episodes", "must be >= 1")
         self.need(
             self.formation in self.env.formations,
             "formation",
@@ -136,6 +149,7 @@ def train(
         division, partner, upstream = fixed_rule(config.formation), None, {}
     else:
         division, (partner, upstream) = make_rule("ce"), _partner(config, partners or {})
+    select = _selection(config, partners) if config.select_every else None
     task = Task(
         division=division,
         reward=REWARDS[config.reward],
@@ -144,7 +158,15 @@ def train(
     )
     meta = {"stage": STAGE, "config": config, "upstream": upstream}
     learner = train_mappo(
-        config.env, config.mappo, task, out, run_meta=meta, resume=resume, progress=progress
+        config.env,
+        config.mappo,
+        task,
+        out,
+        run_meta=meta,
+        resume=resume,
+        progress=progress,
+        select=select,
+        select_every=config.select_every,
     )
     write_artifact(
         out,
@@ -155,8 +177,26 @@ def train(
         upstream=upstream,
         env=config.env.to_dict(),
         network=learner.actor.spec(),
+        info=None if learner.selected is None else {"selected": learner.selected},
     )
     return out
+
+
+def _selection(
+    config: TeacherConfig, partners: TeacherDirs | None
+) -> Callable[[GaussianActor], float]:
+    """The teacher's selection score (``select_every``): its division and partners of their
+    own, so that the training's are left as they are."""
+    seed = SELECT_SEED + config.mappo.seed
+    device = config.mappo.device
+    if config.division == "fixed":
+        rule, actors = fixed_rule(config.formation), None
+    else:
+        rule = make_rule("ce")
+        actors = {c: actor for c, (actor, _, _) in load_each(partners or {}, device).items()}
+    return selection_score(
+        config.env, rule, config.select_episodes, seed, device, actors, config.formation
+    )
 
 
 def _partner(config: TeacherConfig, given: TeacherDirs) -> tuple[PartnerFn, dict[str, Any]]:
