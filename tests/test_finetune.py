@@ -95,6 +95,9 @@ def test_at_reward_adds_R_at_to_R_per_env() -> None:
     combined = at_reward("R+R_at", w_at=2.0)(terms).sum(-1)
     torch.testing.assert_close(combined, terms.total + 2.0 * terms.alternative)
     torch.testing.assert_close(at_reward("R_at")(terms).sum(-1), terms.alternative)
+    shaped = at_reward("R+R_at+shape", w_at=2.0)(terms).sum(-1)
+    assert bool((terms.shape < 0).all())  # random positions: no group is exactly its template
+    torch.testing.assert_close(shaped, combined + terms.shape.sum(-1))
 
 
 def test_finetune_under_il_leaves_pi_f_untouched_and_moves_pi_s(tmp_path: Path) -> None:

@@ -37,13 +37,13 @@ from iamappo.env.config import FMAConfig
 from iamappo.hierarchy.rollout import SELECT_SEED, selection_score
 from iamappo.hierarchy.rules import CentralRule, DivisionRule, LearnedRule
 from iamappo.mappo.config import MAPPOConfig
-from iamappo.mappo.trainer import RewardFn, Task, attracted_reward, term_reward
+from iamappo.mappo.trainer import RewardFn, Task, attracted_reward, shaped_reward, term_reward
 from iamappo.mappo.trainer import train as train_mappo
 from iamappo.stages import distill, imitate
 
 STAGE = "finetune"
 RULES = ("ce", "il")
-AT_REWARDS = ("R+R_at", "R_at")
+AT_REWARDS = ("R+R_at", "R_at", "R+R_at+shape")
 
 
 def _default_mappo() -> MAPPOConfig:
@@ -71,7 +71,10 @@ class FinetuneConfig(ConfigBase):
     """The frozen division rule: ``ce``, the central rule pi_f* (AT-MAPPO); ``il``, the
     imitated pi_f (IA-MAPPO)."""
     reward: str = "R+R_at"
-    """``R+R_at``: R(t) + w_at R_at (our default); ``R_at``: the paper's literal AT reward."""
+    """``R+R_at``: R(t) + w_at R_at (our default); ``R_at``: the paper's literal AT reward;
+    ``R+R_at+shape``: R(t) + w_at R_at plus each agent's share of its group's formation error
+    without the tolerance phi_f (:attr:`RewardTerms.shape`), which a group gathered into one
+    point pays where R_f does not (a learner's shaping; evaluation and selection use R)."""
     w_at: float = 1.0
     """Weight of R_at in ``R+R_at``."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=_default_mappo)
@@ -104,8 +107,12 @@ class FinetuneConfig(ConfigBase):
 
 
 def at_reward(reward: str, w_at: float = 1.0) -> RewardFn:
-    """Each agent's share ``[B, N]`` of the AT reward: R + w_at R_at, or R_at alone."""
-    return term_reward("R_at") if reward == "R_at" else attracted_reward(w_at)
+    """Each agent's share ``[B, N]`` of the AT reward ``reward`` (one of :data:`AT_REWARDS`):
+    R + w_at R_at, R_at alone, or R + w_at R_at + the shape term."""
+    if reward == "R_at":
+        return term_reward("R_at")
+    attracted = attracted_reward(w_at)
+    return shaped_reward(attracted) if reward == "R+R_at+shape" else attracted
 
 
 def frozen_rule(
