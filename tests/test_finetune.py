@@ -205,6 +205,30 @@ def test_finetune_refuses_bad_configs(tmp_path: Path) -> None:
     assert partial.mappo.init_log_std == FinetuneConfig().mappo.init_log_std
 
 
+def test_finetune_with_actor_id_starts_from_pi_s_and_learns_each_agents_own_weights(
+    tmp_path: Path,
+) -> None:
+    student = make_student(tmp_path / "student")
+    pi_s = distill.load(student)[0]
+    env = FMAEnv(ENV, num_envs=3, seed=4)
+    obs = env.observe_team(env.state.pattern)[0]
+    # with a vanishing learning rate the run ends where it starts: pi_s, widened
+    still = FinetuneConfig(
+        rule="ce", mappo=TINY.replace(actor_id=True, actor_lr=1e-12, update_obs_norm=False)
+    )
+    held, _ = finetune.load(finetune.train(still, student, tmp_path / "still", progress=False))
+    with torch.no_grad():
+        torch.testing.assert_close(held(obs), pi_s(obs))
+    assert held.own_id == ENV.num_agents
+    widened = FinetuneConfig(rule="ce", mappo=TINY.replace(actor_id=True))
+    out = finetune.train(widened, student, tmp_path / "at", progress=False)
+    tuned, record = finetune.load(out, student, rule="ce")
+    assert record.network == pi_s.spec() | {"own_id": ENV.num_agents}
+    assert tuned.mean.net[0].weight[:, -ENV.num_agents :].abs().amax() > 0  # it learns them
+    rule, policy = build("AT", Artifacts(distill=student, finetune_ce=out))
+    assert rollout(env, policy, rule, seed=5).reward.shape == (ENV.episode_length, 3, 5)
+
+
 def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
     student = make_student(tmp_path / "student")
     pi_f_dir = make_pi_f(tmp_path / "imitate", student)

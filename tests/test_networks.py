@@ -5,7 +5,13 @@ import pytest
 import torch
 
 from iamappo.common import networks
-from iamappo.common.networks import Critic, GaussianActor, centred_state, relative_obs
+from iamappo.common.networks import (
+    Critic,
+    GaussianActor,
+    centred_state,
+    relative_obs,
+    with_own_identity,
+)
 from iamappo.env import FMAConfig, FMAEnv, core
 from iamappo.hierarchy.rules import (
     DivisionPolicy,
@@ -144,6 +150,38 @@ def test_agent_identity_or_slot_lets_a_shared_actor_split_a_point() -> None:
             action = actor(env.observe_team(env.state.pattern)[0])  # [B, N, 2]
         spread = (action - action[:, :1]).abs().amax()
         assert (spread > 1e-2) == parts, config
+
+
+def test_an_actor_with_its_own_identity_starts_as_the_actor_and_can_split_a_point() -> None:
+    config = FMAConfig()
+    env = FMAEnv(config, num_envs=3, seed=1)
+    torch.manual_seed(0)
+    actor = GaussianActor(config.team_obs_dim, 2, (8, 8), -1.0, "relative")
+    torch.nn.init.normal_(actor.mean.net[-1].weight)
+    actor.obs_norm.update(torch.randn(64, config.team_obs_dim) * 3.0 + 1.0)
+    wide = with_own_identity(actor, config.num_agents)
+    obs = env.observe_team(env.state.pattern)[0]  # [B, N, D]
+    with torch.no_grad():
+        torch.testing.assert_close(wide(obs), actor(obs))  # zero weights on the one-hot
+        assert wide.spec() == actor.spec() | {"own_id": 8}
+        # a group gathered into one point: every member sees the same h'_i
+        point = obs[:, :1].expand_as(obs)
+        same = actor(point)
+        assert (same - same[:, :1]).abs().amax() < 1e-6
+        wide.mean.net[0].weight[:, -8:].normal_()  # what fine-tuning may learn
+        parted = wide(point)
+        assert (parted - parted[:, :1]).abs().amax() > 1e-2
+        copy = GaussianActor.from_spec(wide.spec(), wide.state_dict())
+        assert copy.own_id == 8 and torch.equal(copy(obs), wide(obs))
+    with pytest.raises(ValueError, match="own_id=8 needs the agent axis"):
+        wide(obs[:, :4])
+    with pytest.raises(ValueError, match="already has own_id"):
+        with_own_identity(wide, 8)
+    for bad in (-1, 2.0, True):
+        with pytest.raises(ValueError, match="own_id"):
+            GaussianActor.from_spec({**wide.spec(), "own_id": bad})
+    assert "own_id" not in actor.spec()  # the records of actors without it read as before
+    assert GaussianActor.from_spec(actor.spec()).own_id == 0
 
 
 def test_an_actor_spec_records_its_identity_width() -> None:

@@ -127,7 +127,10 @@ class GaussianActor(nn.Module):
     ``obs_norm`` (updated by the trainer between iterations, frozen within one). Actions are
     sampled unclipped (the env clips them); log-probabilities are of the unclipped sample.
     ``id_dim``: the observation's last floats that are the agent's identity, not positions
-    (``FMAConfig.id_dim``).
+    (``FMAConfig.id_dim``). ``own_id`` = N > 0: the actor itself appends to its normalised input
+    the one-hot of each agent's index over the agent axis (the second-to-last of ``obs``, of
+    size N), so that agents in one place can act differently with h'_i unchanged
+    (``MAPPOConfig.actor_id``; :func:`with_own_identity` adds it to a trained actor).
     """
 
     def __init__(
@@ -138,14 +141,17 @@ class GaussianActor(nn.Module):
         init_log_std: float,
         inputs: str = "raw",
         id_dim: int = 0,
+        own_id: int = 0,
     ) -> None:
         super().__init__()
         check_inputs(inputs)
         if not 0 <= id_dim < obs_dim:
             raise ValueError(f"id_dim={id_dim}: must be >= 0 and below obs_dim={obs_dim}")
-        self.inputs, self.id_dim = inputs, id_dim
+        if not is_int(own_id) or own_id < 0:
+            raise ValueError(f"own_id={own_id!r}: must be an int >= 0 (0: no own identity)")
+        self.inputs, self.id_dim, self.own_id = inputs, id_dim, own_id
         self.obs_norm = RunningMeanStd((obs_dim,))
-        self.mean = MLP(obs_dim, hidden, act_dim, out_gain=0.01)
+        self.mean = MLP(obs_dim + own_id, hidden, act_dim, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
@@ -153,7 +159,16 @@ class GaussianActor(nn.Module):
         return relative_obs(obs, self.id_dim) if self.inputs == "relative" else obs
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.mean(self.obs_norm.normalize(self.features(obs)))
+        x = self.obs_norm.normalize(self.features(obs))
+        if self.own_id:
+            if obs.dim() < 2 or obs.shape[-2] != self.own_id:
+                raise ValueError(
+                    f"obs {tuple(obs.shape)}: an actor with own_id={self.own_id} needs the "
+                    f"agent axis, of size {self.own_id}, second to last"
+                )
+            eye = torch.eye(self.own_id, dtype=x.dtype, device=x.device)
+            x = torch.cat([x, eye.expand(*x.shape[:-1], self.own_id)], dim=-1)
+        return self.mean(x)
 
     def sample(
         self, obs: torch.Tensor, generator: torch.Generator
@@ -174,18 +189,20 @@ class GaussianActor(nn.Module):
 
     def spec(self) -> dict[str, Any]:
         """What rebuilds the network (JSON-able): ``{"obs_dim", "act_dim", "hidden_sizes",
-        "inputs", "id_dim"}``.
+        "inputs", "id_dim"}``, and ``"own_id"`` where it is not 0 (so the records of actors
+        without it read as before).
 
         The std's initial value is not part of it: the learned ``log_std`` is in the state.
         """
         linears = [m for m in self.mean.net if isinstance(m, nn.Linear)]
-        return {
-            "obs_dim": linears[0].in_features,
+        spec = {
+            "obs_dim": linears[0].in_features - self.own_id,
             "act_dim": linears[-1].out_features,
             "hidden_sizes": [m.out_features for m in linears[:-1]],
             "inputs": self.inputs,
             "id_dim": self.id_dim,
         }
+        return spec | ({"own_id": self.own_id} if self.own_id else {})
 
     @classmethod
     def from_spec(
@@ -193,12 +210,15 @@ class GaussianActor(nn.Module):
     ) -> GaussianActor:
         """The actor :meth:`spec` describes, with ``state`` (a state dict) loaded if given.
 
-        A spec without ``inputs`` or ``id_dim`` (written before they existed) is ``raw`` with no
-        identity. Raises ValueError if ``spec`` is malformed or ``state`` does not fit the
-        network.
+        A spec without ``inputs``, ``id_dim`` or ``own_id`` (written before they existed) is
+        ``raw`` with no identity. Raises ValueError if ``spec`` is malformed or ``state`` does
+        not fit the network.
         """
         check_spec(spec, ints=("obs_dim", "act_dim"), lists=("hidden_sizes",))
         inputs, id_dim = spec.get("inputs", "raw"), spec.get("id_dim", 0)
+        own_id = spec.get("own_id", 0)
+        if not is_int(own_id) or own_id < 0:
+            raise ValueError(f"network {dict(spec)}: own_id={own_id!r} must be an int >= 0")
         if inputs not in INPUTS:
             raise ValueError(f"network {dict(spec)}: inputs={inputs!r} is not one of {INPUTS}")
         if not is_int(id_dim) or not 0 <= id_dim < spec["obs_dim"]:
@@ -212,10 +232,27 @@ class GaussianActor(nn.Module):
             init_log_std=0.0,
             inputs=inputs,
             id_dim=id_dim,
+            own_id=own_id,
         )
         if state is not None:
             load_state(actor, state, spec)
         return actor
+
+
+def with_own_identity(actor: GaussianActor, num_agents: int) -> GaussianActor:
+    """A copy of ``actor`` (with no own identity) that appends each agent's one-hot over
+    ``num_agents`` agents to its input (``own_id``), the new first-layer weights at zero: it
+    acts exactly as ``actor`` until they are trained."""
+    if actor.own_id:
+        raise ValueError(f"the actor already has own_id={actor.own_id}")
+    spec = actor.spec()
+    widened = GaussianActor.from_spec(spec | {"own_id": num_agents})
+    state = {k: v.clone() for k, v in actor.state_dict().items()}
+    first = "mean.net.0.weight"
+    weight = state[first]
+    state[first] = torch.cat([weight, weight.new_zeros(weight.shape[0], num_agents)], dim=1)
+    load_state(widened, state, widened.spec())
+    return widened.to(weight.device)
 
 
 class Critic(nn.Module):

@@ -73,6 +73,11 @@ class MAPPOConfig(ConfigBase):
     floats after s). The division rule picks the patterns; under a learned rule (pi_f) they are
     no simple function of s. Where the next pattern is not picked yet (the rollout's last step,
     an episode's final state) the pattern just held stands in."""
+    actor_id: bool = False
+    """The actor appends the one-hot of each agent's index over the N agents to its normalised
+    input (``GaussianActor.own_id``; h'_i itself is unchanged), so that agents standing in one
+    place can act differently. Fine-tuning widens pi_s with these inputs, their first-layer
+    weights at zero, so the run starts from pi_s exactly (docs/hierarchy.md)."""
     init_kl_coef: float = 0.0
     """Weight of KL(pi_init || pi) in the actor's loss, the mean over the learner's agent-steps:
     pi_init is the actor the run started from (``train``'s ``init_actor``; in fine-tuning,

@@ -188,7 +188,13 @@ class MAPPO:
         dev = torch.device(config.device)
         torch.manual_seed(config.seed)
         self.actor = GaussianActor(
-            obs_dim, 2, config.hidden_sizes, config.init_log_std, config.inputs, id_dim
+            obs_dim,
+            2,
+            config.hidden_sizes,
+            config.init_log_std,
+            config.inputs,
+            id_dim,
+            own_id=num_agents if config.actor_id else 0,
         ).to(dev)
         self.actor.log_std.requires_grad_(config.learn_std)
         heads = num_agents if config.credit == "agent" else 1

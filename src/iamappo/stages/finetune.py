@@ -32,7 +32,7 @@ from iamappo.common.artifact import (
 )
 from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError
-from iamappo.common.networks import GaussianActor
+from iamappo.common.networks import GaussianActor, with_own_identity
 from iamappo.env.config import FMAConfig
 from iamappo.hierarchy.rollout import SELECT_SEED, selection_score
 from iamappo.hierarchy.rules import CentralRule, DivisionRule, LearnedRule
@@ -156,6 +156,8 @@ def train(
     spec = student.spec()
     mappo = config.mappo.replace(hidden_sizes=tuple(spec["hidden_sizes"]), inputs=spec["inputs"])
     upstream = {"distill": student_artifact.identity(), **extra}
+    # mappo.actor_id: pi_s widened by each agent's one-hot, its new weights at zero
+    start = with_own_identity(student, env_config.num_agents) if mappo.actor_id else student
     meta = {
         "stage": STAGE,
         "config": config,
@@ -177,7 +179,7 @@ def train(
         run_meta=meta,
         resume=resume,
         progress=progress,
-        init_actor=student.state_dict(),
+        init_actor=start.state_dict(),
         select=select,
         select_every=config.select_every,
         select_restart=config.select_restart,
