@@ -76,7 +76,7 @@ class FinetuneConfig(ConfigBase):
     without the tolerance phi_f (:attr:`RewardTerms.shape`), which a group gathered into one
     point pays where R_f does not (a learner's shaping; evaluation and selection use R)."""
     w_at: float = 1.0
-    """Weight of R_at in ``R+R_at``."""
+    """Weight of R_at in ``R+R_at`` and ``R+R_at+shape``."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=_default_mappo)
     """The trainer's hyperparameters (defaults: fine-tuning's, see docs/assumptions.md)."""
     select_every: int = 0
