@@ -214,6 +214,16 @@ def test_a_stage_nothing_can_run_beside_takes_every_cpu() -> None:
     assert stage_threads("imitate", 1, 2) == 1
 
 
+def test_only_the_paper_presets_ia_fine_tuning_can_open_a_point() -> None:
+    # measured over five seeds (docs/assumptions.md, "opening a point in fine-tuning"): adopted
+    # for the paper preset's finetune_il, not for its finetune_ce nor at the quick budget
+    paper = PRESETS["paper"]
+    assert paper.finetune_il.reward == "R+R_at+shape" and paper.finetune_il.mappo.actor_id
+    assert paper.finetune_il.mappo.replace(actor_id=False) == paper.finetune_ce.mappo
+    for name, config in [("paper", paper.finetune_ce), ("quick", PRESETS["quick"].finetune_il)]:
+        assert (config.reward, config.mappo.actor_id) == ("R+R_at", False), name
+
+
 def test_seeds_reach_every_stage() -> None:
     seeded = SMOKE.with_seed(7)
     assert {seeded.teacher8.mappo.seed, seeded.teacher4.mappo.seed, seeded.distill.seed} == {7}

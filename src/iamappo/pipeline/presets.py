@@ -141,9 +141,13 @@ def _preset(
     finetune_mappo: dict,
     episodes: int,
     seconds: dict[str, float],
+    open_points_il: bool = False,
 ) -> Preset:
     tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
     finetune = {"mappo": tuned, "select_every": SELECT_EVERY, "select_episodes": SELECT_EPISODES}
+    # open_points_il: IA's fine-tuning adds the shape term to its reward and each agent's own
+    # identity to pi_s (docs/assumptions.md, "opening a point in fine-tuning")
+    opening = {"reward": "R+R_at+shape", "mappo": tuned.replace(actor_id=True)}
     return Preset(
         name=name,
         teacher8=TeacherConfig(
@@ -158,7 +162,9 @@ def _preset(
         distill=distill,
         imitate=imitate,
         finetune_ce=FinetuneConfig(rule="ce", **finetune),
-        finetune_il=FinetuneConfig(rule="il", **finetune),
+        finetune_il=FinetuneConfig(
+            rule="il", **(finetune | opening if open_points_il else finetune)
+        ),
         episodes=episodes,
         seconds=seconds,
     )
@@ -235,6 +241,7 @@ PRESETS: dict[str, Preset] = {
         finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
         seconds=_seconds(380, 385, 440, 120, 600, 600, 50, 30),
+        open_points_il=True,
     ),
     "quick": _preset(
         "quick",
