@@ -148,6 +148,7 @@ def _preset(
     # open_points_il: IA's fine-tuning adds the shape term to its reward and each agent's own
     # identity to pi_s (docs/assumptions.md, "opening a point in fine-tuning")
     opening = {"reward": "R+R_at+shape", "mappo": tuned.replace(actor_id=True)}
+    finetune_il = finetune | opening if open_points_il else finetune
     return Preset(
         name=name,
         teacher8=TeacherConfig(
@@ -162,9 +163,7 @@ def _preset(
         distill=distill,
         imitate=imitate,
         finetune_ce=FinetuneConfig(rule="ce", **finetune),
-        finetune_il=FinetuneConfig(
-            rule="il", **(finetune | opening if open_points_il else finetune)
-        ),
+        finetune_il=FinetuneConfig(rule="il", **finetune_il),
         episodes=episodes,
         seconds=seconds,
     )
