@@ -184,6 +184,27 @@ def test_central_collection_keeps_each_agent_step_for_the_teacher_of_its_pattern
             assert torch.equal(action, loaded.actors[c](obs))  # labelled by its own teacher
 
 
+def test_both_collections_hold_the_fixed_half_then_the_central_half(tmp_path: Path) -> None:
+    env_config = ENV.replace(adversary_init_distance=(2.0, 3.6))  # the rule plays F8 and F4
+    dirs = [make_teacher(tmp_path / f"t{c}", c, env=env_config, seed=c) for c in (8, 4)]
+    loaded = load_teachers(dirs)
+
+    def fill(collect: str, episodes: int) -> dict[int, distill.ReplayMemory]:
+        return fill_replay(loaded, episodes, 10_000, num_envs=2, seed=3, collect=collect)
+
+    both, fixed, central = fill("both", 5), fill("fixed", 3), fill("central", 2)
+    for c, memory in both.items():
+        parts = zip(fixed[c].contents(), central[c].contents(), strict=True)
+        expected = [torch.cat(part) for part in parts]
+        assert all(
+            torch.equal(got, want) for got, want in zip(memory.contents(), expected, strict=True)
+        )
+    steps = env_config.episode_length * env_config.num_agents
+    assert len(fixed[8]) == len(fixed[4]) == 3 * steps  # ceil(5 / 2) per teacher, fixed
+    assert sum(len(m) for m in central.values()) == 2 * 2 * steps  # floor(5 / 2) per teacher
+    assert min(len(m) for m in central.values()) > 0  # the central half played both patterns
+
+
 def test_a_central_collection_that_never_plays_a_pattern_is_refused(
     teachers: dict[int, Path], tmp_path: Path
 ) -> None:

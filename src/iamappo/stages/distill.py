@@ -57,7 +57,7 @@ from iamappo.stages.teacher import TeacherDirs
 STAGE = "distill"
 BAR = 0.9
 """The student's mean R must be at least 90 % of its teacher's: R_s >= R_c / BAR (R <= 0)."""
-COLLECTIONS = ("fixed", "central")
+COLLECTIONS = ("fixed", "central", "both")
 """Where the teachers fill the replay memory (:attr:`DistillConfig.collect`)."""
 
 
@@ -72,7 +72,8 @@ class DistillConfig(ConfigBase):
     (:data:`COLLECTIONS`, :func:`fill_replay`): ``fixed``, each teacher in its own formation held
     by every agent (the paper); ``central``, all teachers together under the central rule, each
     agent-step kept for the teacher of the pattern it holds (the states of the hierarchy; the
-    presets' F8 teacher is trained there, ``TeacherConfig.division="central"``)."""
+    presets' F8 teacher is trained there, ``TeacherConfig.division="central"``); ``both``, half
+    of the episodes each way, the fixed formations first."""
     holdout_episodes: int = 8
     """Further episodes per teacher (seed + 1), never trained on: the held-out loss."""
     num_envs: int = 64
@@ -274,6 +275,9 @@ def fill_replay(
     rule pi_f*, every agent by the teacher of the pattern it holds (:func:`teachers_policy`), and
     each agent-step goes to the memory of the pattern it holds: the hierarchy's states, where a
     teacher trained under the central rule (``TeacherConfig.division``) learned to act.
+    ``"both"``: ``episodes - episodes // 2`` episodes per teacher as under ``"fixed"``, then
+    ``episodes // 2`` per teacher as under ``"central"`` (each part's envs reseeded with
+    ``seed``, the noise running on); a memory that overflows keeps its newest pairs, as always.
     Episodes run ``num_envs`` at a time, on h'_i = ``env.observe_team(pattern)[0]``; every
     agent-step stores (h'_i ``[obs_dim]``, the raw mean action ``[2]`` of its teacher). With
     ``noise = 0`` the teachers act with their mean; with ``noise > 0`` each agent acts with mean
@@ -288,10 +292,12 @@ def fill_replay(
         c: ReplayMemory(capacity, teachers.env.team_obs_dim, device=teachers.device)
         for c in teachers.actors
     }
-    if collect == "fixed":
-        plays = [(fixed_rule(c), {c: actor}, episodes) for c, actor in teachers.actors.items()]
-    else:
-        plays = [(make_rule("ce"), teachers.actors, episodes * len(teachers.actors))]
+    central = {"fixed": 0, "central": episodes, "both": episodes // 2}[collect]  # per teacher
+    plays = [
+        (fixed_rule(c), {c: actor}, episodes - central) for c, actor in teachers.actors.items()
+    ]
+    plays.append((make_rule("ce"), teachers.actors, central * len(teachers.actors)))
+    plays = [play for play in plays if play[2] > 0]
     total = max(n for *_, n in plays)
     env = FMAEnv(teachers.env, num_envs=min(num_envs, total), device=teachers.device)
     generator = torch.Generator(teachers.device).manual_seed(seed)
