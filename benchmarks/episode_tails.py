@@ -3,7 +3,7 @@
 Per method, on the same seeded episodes: the mean and the median of R per episode, the share of
 the summed R that the worst 5 % of episodes carry, and the worst episode; then, of each term of
 R (R_f, R_a, R_e), the share of its sum that those worst episodes carry, which says what the tail
-is made of. Two methods with the same mean can differ in either: the median says what the
+is made of. Two methods with the same mean can differ in any of these: the median says what the
 typical episode pays, the shares and the worst episode what the tail does.
 
     python benchmarks/episode_tails.py --run runs/paper --episodes 600 --seed 12345

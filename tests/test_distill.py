@@ -200,9 +200,16 @@ def test_both_collections_hold_the_fixed_half_then_the_central_half(tmp_path: Pa
             torch.equal(got, want) for got, want in zip(memory.contents(), expected, strict=True)
         )
     steps = env_config.episode_length * env_config.num_agents
-    assert len(fixed[8]) == len(fixed[4]) == 3 * steps  # ceil(5 / 2) per teacher, fixed
+    assert all(len(both[c]) == 3 * steps + len(central[c]) for c in both)  # ceil(5 / 2) fixed
     assert sum(len(m) for m in central.values()) == 2 * 2 * steps  # floor(5 / 2) per teacher
     assert min(len(m) for m in central.values()) > 0  # the central half played both patterns
+
+
+@pytest.mark.parametrize("field", ["episodes_per_teacher", "holdout_episodes"])
+def test_both_collections_need_two_episodes_to_halve(field: str) -> None:
+    with pytest.raises(ConfigError, match=f"{field}.*collect='both'"):
+        DistillConfig(collect="both", **{field: 1})
+    DistillConfig(collect="fixed", **{field: 1})  # one episode is enough for one collection
 
 
 def test_a_central_collection_that_never_plays_a_pattern_is_refused(

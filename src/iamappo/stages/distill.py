@@ -131,6 +131,12 @@ class DistillConfig(ConfigBase):
         need(self.lr > 0, "lr", "must be > 0")
         need(self.noise >= 0, "noise", "must be >= 0")
         need(self.collect in COLLECTIONS, "collect", f"must be one of {list(COLLECTIONS)}")
+        for name in ("episodes_per_teacher", "holdout_episodes"):
+            need(
+                self.collect != "both" or getattr(self, name) >= 2,
+                name,
+                "must be >= 2 with collect='both' (half of them each way)",
+            )
         need(
             self.hidden_sizes is None
             or (len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes)),
