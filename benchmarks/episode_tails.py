@@ -61,9 +61,9 @@ def main() -> None:
     shares = " | ".join(f"{name} in it" for name in PARTS)
     print(f"| method | mean R | median R | R in the worst {WORST:.0%} | worst episode | {shares} |")
     print("|---|---:|---:|---:|---:|" + "---:|" * len(PARTS))
+    env = FMAEnv(config, num_envs=args.episodes, seed=args.seed)  # rollout reseeds it per method
     for name in args.methods:
         rule, policy = build(name, artifacts)
-        env = FMAEnv(config, num_envs=args.episodes, seed=args.seed)
         episode = rollout(env, policy, rule, seed=args.seed)
         m = tails(episode.return_of("R"), {part: episode.return_of(part) for part in PARTS})
         parts = " | ".join(_percent(m[f"tail_{part}"]) for part in PARTS)
