@@ -245,6 +245,23 @@ def test_every_stage_takes_the_same_overrides(stage, pairs, check, trained, caps
     assert check(trained[stage])
 
 
+def test_finetune_at_names_the_at_run_ia_takes(monkeypatch, tmp_path, capsys) -> None:
+    given: dict[str, object] = {}
+
+    def train(config: object, *args: object, **kw: object) -> Path:
+        given.update(config=config, at_dir=kw.get("at_dir"))
+        return tmp_path
+
+    monkeypatch.setattr(finetune, "train", train)
+    argv = ["finetune", "--rule", "il", "--distill", "d", "--imitate", "i", "--out", "o"]
+    assert run([*argv, "--at", "a", "from_at=start"], capsys)[0] == 0
+    assert given["config"].from_at == "start" and given["at_dir"] == "a"
+    assert run(argv, capsys)[0] == 0
+    assert given["config"].from_at == "no" and given["at_dir"] is None
+    rc, _, err = run([*STAGE_COMMANDS["finetune"], "from_at=start"], capsys)
+    assert rc == 2 and "FinetuneConfig.from_at" in err and "only rule 'il'" in err
+
+
 def test_env_commands_take_bare_and_env_prefixed_keys() -> None:
     config = cli.env_config(parse(["comm", "env.episode_length=10", "k_e=5"]))
     assert (config.episode_length, config.k_e) == (10, 5.0)

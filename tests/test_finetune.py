@@ -229,6 +229,76 @@ def test_finetune_with_actor_id_starts_from_pi_s_and_learns_each_agents_own_weig
     assert rollout(env, policy, rule, seed=5).reward.shape == (ENV.episode_length, 3, 5)
 
 
+def test_ia_fine_tuning_can_start_from_at_and_records_it(tmp_path: Path) -> None:
+    student = make_student(tmp_path / "student")
+    pi_f_dir = make_pi_f(tmp_path / "imitate", student)
+    at = finetune.train(config("ce"), student, tmp_path / "at", progress=False)
+    at_actor = finetune.load(at, student, rule="ce")[0]
+    env = FMAEnv(ENV, num_envs=3, seed=4)
+    obs = env.observe_team(env.state.pattern)[0]
+    # a vanishing learning rate ends where it starts: AT's actor, widened by the identity
+    still = FinetuneConfig(
+        rule="il",
+        from_at="start",
+        mappo=TINY.replace(actor_id=True, actor_lr=1e-12, update_obs_norm=False),
+    )
+    out = finetune.train(still, student, tmp_path / "ia", pi_f_dir, progress=False, at_dir=at)
+    held, record = finetune.load(out, student, pi_f_dir, rule="il")
+    with torch.no_grad():
+        torch.testing.assert_close(held(obs), at_actor(obs))
+        assert not torch.allclose(at_actor(obs), distill.load(student)[0](obs))  # AT moved it
+    assert record.upstream["finetune_ce"] == read_artifact(at).identity()
+    assert set(record.upstream) == {"distill", "imitate", "finetune_ce"}
+    # an AT actor that has the identity already is not widened twice, nor dropped
+    identity = TINY.replace(actor_id=True)
+    at_id = finetune.train(
+        FinetuneConfig(rule="ce", mappo=identity), student, tmp_path / "at_id", progress=False
+    )
+    with_id = FinetuneConfig(rule="il", from_at="start", mappo=identity)
+    again = finetune.train(with_id, student, tmp_path / "ia2", pi_f_dir, False, False, at_id)
+    assert read_artifact(again).network == read_artifact(at_id).network
+    without = config("il", from_at="start")
+    with pytest.raises(ConfigError, match=r"mappo\.actor_id=false.*set mappo\.actor_id=true"):
+        finetune.train(without, student, tmp_path / "ia3", pi_f_dir, False, False, at_id)
+    with pytest.raises(ConfigError, match="need the AT run's directory"):
+        finetune.train(without, student, tmp_path / "ia4", pi_f_dir, progress=False)
+    with pytest.raises(ConfigError, match="need the AT run's directory"):
+        finetune.train(config("il"), student, tmp_path / "ia5", pi_f_dir, False, False, at)
+    with pytest.raises(ConfigError, match=r"FinetuneConfig\.from_at.*only rule 'il'"):
+        FinetuneConfig(rule="ce", from_at="start")
+    with pytest.raises(ConfigError, match=r"FinetuneConfig\.from_at.*one of"):
+        FinetuneConfig(rule="il", from_at="yes")
+    with pytest.raises(ConfigError, match=r"FinetuneConfig\.from_at.*select_every > 0"):
+        FinetuneConfig(rule="il", from_at="candidate")
+
+
+@pytest.mark.parametrize("at_score, kept", [(1.0, True), (-10.0, False)])
+def test_at_as_a_candidate_is_kept_only_if_it_scores_best(
+    at_score: float, kept: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    student = make_student(tmp_path / "student")
+    pi_f_dir = make_pi_f(tmp_path / "imitate", student)
+    at = finetune.train(config("ce"), student, tmp_path / "at", progress=False)
+    at_weight = finetune.load(at, student, rule="ce")[0].mean.net[0].weight
+
+    def scores(*args: object, **kw: object):  # AT's actor scores at_score, every other -1
+        return lambda actor: at_score if torch.equal(actor.mean.net[0].weight, at_weight) else -1.0
+
+    monkeypatch.setattr(finetune, "selection_score", scores)
+    own = config("il", select_every=1, select_episodes=2)
+    alone = finetune.train(own, student, tmp_path / "alone", pi_f_dir, progress=False)
+    chosen = config("il", select_every=1, select_episodes=2, from_at="candidate")
+    out = finetune.train(chosen, student, tmp_path / "ia", pi_f_dir, False, False, at)
+    record = read_artifact(out)
+    assert record.info["at"] == {"score": at_score, "kept": kept}
+    assert record.info["selected"] == read_artifact(alone).info["selected"]
+    expected = at if kept else alone  # IA's own pick is the one its run alone makes
+    assert record.files[WEIGHTS] == read_artifact(expected).files[WEIGHTS]
+    # the training is the same run: AT as a candidate changes only which actor is kept
+    rows = read_csv(out / "metrics.csv")["loss/policy"]
+    assert rows == read_csv(tmp_path / "alone" / "metrics.csv")["loss/policy"]
+
+
 def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
     student = make_student(tmp_path / "student")
     pi_f_dir = make_pi_f(tmp_path / "imitate", student)

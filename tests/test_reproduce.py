@@ -20,7 +20,14 @@ from iamappo.evaluation.evaluate import evaluate_methods, read_metrics, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
 from iamappo.evaluation.shipped import export_policies
-from iamappo.pipeline.presets import PRESETS, STAGES, alone, stage_threads, upstream_of
+from iamappo.pipeline.presets import (
+    PRESETS,
+    STAGES,
+    UPSTREAM,
+    alone,
+    stage_threads,
+    upstream_of,
+)
 from iamappo.pipeline.reproduce import MARKER, Pipeline
 from iamappo.stages import finetune, teacher
 
@@ -137,6 +144,28 @@ def test_a_changed_parameter_reruns_its_stage_and_what_depends_on_it(
     pipeline = Pipeline(root, changed, progress=False)
     pipeline.run()
     assert pipeline.ran == list(STAGES[2:])
+
+
+def test_ia_fine_tuning_that_takes_at_waits_for_it_and_follows_its_changes(
+    smoke_run: Path, tmp_path: Path
+) -> None:
+    root = copy(smoke_run, tmp_path)
+    from_at = SMOKE.override({"finetune_il.from_at": "candidate"})
+    assert from_at.graph["finetune_il"] == ("distill", "imitate", "finetune_ce")
+    assert SMOKE.graph == UPSTREAM  # the paper's start: IA's fine-tuning beside AT's
+    # finetune_il now comes after every stage but evaluate and report: it has both CPUs
+    assert alone("finetune_il", from_at.graph) and not alone("finetune_il")
+    assert [stage_threads(n, 2, 2, from_at.graph) for n in STAGES] == [2, 2, 2, 1, 1, 2, 2, 2]
+    assert from_at.eta_minutes(jobs=2) > SMOKE.eta_minutes(jobs=2)
+    pipeline = Pipeline(root, from_at, progress=False, jobs=2)
+    pipeline.run()
+    assert pipeline.ran == ["finetune_il", "evaluate", "report"]
+    record = read_artifact(root / "finetune_il")
+    assert record.upstream["finetune_ce"] == read_artifact(root / "finetune_ce").identity()
+    changed = from_at.override({"finetune_ce.w_at": 2.0})
+    pipeline = Pipeline(root, changed, progress=False)
+    pipeline.run()
+    assert pipeline.ran == ["finetune_ce", "finetune_il", "evaluate", "report"]
 
 
 def test_a_record_from_before_a_config_field_existed_is_still_cached(

@@ -230,7 +230,7 @@ def _finetune(args: argparse.Namespace) -> None:
     from iamappo.stages import finetune
 
     config = _finetune_config(args)
-    out = finetune.train(config, args.distill, args.out, args.imitate, resume=args.resume)
+    out = finetune.train(config, args.distill, args.out, args.imitate, args.resume, at_dir=args.at)
     name = "AT" if config.rule == "ce" else "IA"
     print(f"pi_s fine-tuned under rule {config.rule} ({name}-MAPPO) written to {out}")
 
@@ -835,6 +835,14 @@ def _finetune_args(p: argparse.ArgumentParser) -> None:
         help="the imitate run directory (pi_f; needed by --rule il)",
     )
     _renamed(p, "--division-dir", "--imitate", "imitate", type=_path)
+    p.add_argument(
+        "--at",
+        type=_path,
+        metavar="DIR",
+        help="an AT run directory (finetune --rule ce of the same --distill) whose pi_s "
+        "--rule il takes, with from_at=start (it starts from it) or from_at=candidate (one "
+        "more candidate of the selection)",
+    )
     _stage(p)
     _device(p, trains=True)
     _overrides(p, "FinetuneConfig (reward, w_at, section mappo)", "mappo.total_env_steps=40000")

@@ -117,17 +117,27 @@ class Preset:
                 )
         return changed
 
+    @property
+    def graph(self) -> dict[str, tuple[str, ...]]:
+        """The stage directories each stage reads under this preset: :data:`UPSTREAM`, and
+        ``finetune_ce`` for ``finetune_il`` when IA's fine-tuning takes AT's pi_s
+        (``finetune_il.from_at``)."""
+        if self.finetune_il.from_at != "no":
+            return UPSTREAM | {"finetune_il": (*UPSTREAM["finetune_il"], "finetune_ce")}
+        return dict(UPSTREAM)
+
     def eta_minutes(self, jobs: int = 1) -> float:
         """The preset's rough wall time in minutes on 2 CPU cores, its stages one after the
-        other (``jobs=1``) or side by side: then the longest chain of :data:`UPSTREAM`, each
+        other (``jobs=1``) or side by side: then the longest chain of its :attr:`graph`, each
         stage that shares the CPUs :data:`ONE_THREAD` times slower on its one core (a stage
         that runs :func:`alone` has both)."""
         if jobs == 1:
             return math.fsum(self.seconds.values()) / 60
-        done: dict[str, float] = {}
+        graph, done = self.graph, {}
         for name in STAGES:  # in order: every stage's upstream comes before it
-            start = max((done[u] for u in UPSTREAM[name]), default=0.0)
-            done[name] = start + self.seconds[name] * (1.0 if alone(name) else ONE_THREAD)
+            start = max((done[u] for u in graph[name]), default=0.0)
+            own = 1.0 if alone(name, graph) else ONE_THREAD
+            done[name] = start + self.seconds[name] * own
         return max(done.values()) / 60
 
 
@@ -198,27 +208,32 @@ UPSTREAM: dict[str, tuple[str, ...]] = {
 """The stage directories each stage reads: what must be finished before it starts."""
 
 
-def upstream_of(name: str) -> set[str]:
-    """Every stage that must finish before stage ``name`` starts: :data:`UPSTREAM`, closed."""
+def upstream_of(name: str, graph: Mapping[str, tuple[str, ...]] = UPSTREAM) -> set[str]:
+    """Every stage that must finish before stage ``name`` starts: ``graph`` (a
+    :attr:`Preset.graph`; :data:`UPSTREAM` by default), closed."""
     found: set[str] = set()
-    for up in UPSTREAM[name]:
-        found |= {up} | upstream_of(up)
+    for up in graph[name]:
+        found |= {up} | upstream_of(up, graph)
     return found
 
 
-def alone(name: str) -> bool:
-    """Whether stage ``name`` is ordered against every other stage (each is upstream or
-    downstream of it), so that side by side nothing can ever run beside it: distill, evaluate
-    and report. Such a stage takes every CPU; the others share them."""
-    before = upstream_of(name)
-    return all(s in before or name in upstream_of(s) for s in STAGES if s != name)
+def alone(name: str, graph: Mapping[str, tuple[str, ...]] = UPSTREAM) -> bool:
+    """Whether stage ``name`` is ordered against every other stage of ``graph`` (each is
+    upstream or downstream of it), so that side by side nothing can ever run beside it: under
+    :data:`UPSTREAM`, the teachers, distill, evaluate and report. Such a stage takes every CPU;
+    the others share them."""
+    before = upstream_of(name, graph)
+    return all(s in before or name in upstream_of(s, graph) for s in STAGES if s != name)
 
 
-def stage_threads(name: str, cpus: int, jobs: int) -> int:
-    """Torch threads of stage ``name`` when up to ``jobs`` stages run side by side on ``cpus``
-    CPUs: all of them if it runs :func:`alone`, else ``cpus // jobs`` (at least one). It
-    depends on the stage, not on timing, so a run's stages use the same threads every time."""
-    return cpus if alone(name) else max(1, cpus // jobs)
+def stage_threads(
+    name: str, cpus: int, jobs: int, graph: Mapping[str, tuple[str, ...]] = UPSTREAM
+) -> int:
+    """Torch threads of stage ``name`` when up to ``jobs`` stages of ``graph`` run side by side
+    on ``cpus`` CPUs: all of them if it runs :func:`alone`, else ``cpus // jobs`` (at least
+    one). It depends on the stage, not on timing, so a run's stages use the same threads every
+    time."""
+    return cpus if alone(name, graph) else max(1, cpus // jobs)
 
 
 _SMOKE_TEACHER = MAPPOConfig(

@@ -47,7 +47,7 @@ from iamappo.env.config import task_overrides
 from iamappo.evaluation.evaluate import evaluate_methods, evaluation_config, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
-from iamappo.pipeline.presets import STAGES, UPSTREAM, Preset, preset, stage_threads
+from iamappo.pipeline.presets import STAGES, Preset, preset, stage_threads
 from iamappo.stages import distill, finetune, imitate, teacher
 
 log = logging.getLogger(__name__)
@@ -229,15 +229,15 @@ class Pipeline:
         context = multiprocessing.get_context("spawn")
         cpus = len(os.sched_getaffinity(0))
         results = context.Queue()
-        todo, finished = list(STAGES), set()
+        todo, finished, graph = list(STAGES), set(), self.preset.graph
         running: dict[str, multiprocessing.process.BaseProcess] = {}
         previous = signal.signal(signal.SIGTERM, _interrupt)  # so that `finally` stops them
         try:
             while todo or running:
-                for name in [s for s in todo if finished.issuperset(UPSTREAM[s])]:
+                for name in [s for s in todo if finished.issuperset(graph[s])]:
                     if len(running) == self.jobs:
                         break
-                    threads = stage_threads(name, cpus, self.jobs)
+                    threads = stage_threads(name, cpus, self.jobs, graph)
                     args = (str(self.root), self.preset, name, self.device, threads, results)
                     running[name] = context.Process(target=_stage_process, args=args)
                     running[name].start()
@@ -289,7 +289,7 @@ class Pipeline:
             return name, ran, failure
 
     def _teacher(self, name: str, config: teacher.TeacherConfig) -> Path:
-        upstream = list(UPSTREAM[name]) if config.division == "central" else []
+        upstream = list(self.preset.graph[name]) if config.division == "central" else []
         partners = [self.root / up for up in upstream]  # keyed by each record's formation
         return self.stage(
             name,
@@ -304,7 +304,7 @@ class Pipeline:
         return self.stage(
             "distill",
             config,
-            list(UPSTREAM["distill"]),
+            list(self.preset.graph["distill"]),
             lambda out, resume: distill.train(config, teachers, out, resume, self.progress),
         )
 
@@ -313,7 +313,7 @@ class Pipeline:
         return self.stage(
             "imitate",
             config,
-            list(UPSTREAM["imitate"]),
+            list(self.preset.graph["imitate"]),
             lambda out, resume: imitate.train(
                 config, self.root / "distill", out, resume, self.progress
             ),
@@ -321,12 +321,13 @@ class Pipeline:
 
     def _finetune(self, name: str, config: finetune.FinetuneConfig) -> Path:
         under = self.root / "imitate" if config.rule == "il" else None
+        at = self.root / "finetune_ce" if config.from_at != "no" else None
         return self.stage(
             name,
             config,
-            list(UPSTREAM[name]),
+            list(self.preset.graph[name]),
             lambda out, resume: finetune.train(
-                config, self.root / "distill", out, under, resume, self.progress
+                config, self.root / "distill", out, under, resume, self.progress, at
             ),
         )
 
@@ -342,14 +343,14 @@ class Pipeline:
             write(result, out)
 
         config = evaluation_config(p.episodes, p.eval_seed, names)
-        return self.stage("evaluate", config, list(UPSTREAM["evaluate"]), run)
+        return self.stage("evaluate", config, list(self.preset.graph["evaluate"]), run)
 
     def _report(self) -> Path:
         config = report_config(self.preset.name, self.preset.seed)
         return self.stage(
             "report",
             config,
-            list(UPSTREAM["report"]),
+            list(self.preset.graph["report"]),
             lambda out, _: write_report(self.root, out, config, self.device),
         )
 

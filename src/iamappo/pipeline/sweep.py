@@ -43,7 +43,7 @@ from iamappo.common.errors import ConfigError
 from iamappo.common.files import write_atomic
 from iamappo.common.lock import hold
 from iamappo.evaluation.aggregate import INSTALL, REPS, SWEEP_FILE, aggregate
-from iamappo.pipeline.presets import STAGES, UPSTREAM, Preset, preset
+from iamappo.pipeline.presets import STAGES, Preset, preset
 
 log = logging.getLogger(__name__)
 
@@ -278,7 +278,7 @@ def _schedule(
         seeded = plans[cell.name].with_seed(seed)
         by_stage: dict[str, Any] = {}
         for stage in STAGES:
-            deps = [by_stage[u] for u in UPSTREAM[stage]]
+            deps = [by_stage[u] for u in seeded.graph[stage]]
             by_stage[stage] = task.remote(str(run), seeded, stage, device, *deps)
             refs[by_stage[stage]] = (cell.name, seed, stage)
         left[(cell.name, seed)] = len(STAGES)
@@ -302,7 +302,8 @@ def _schedule(
                 if ray.get(done[0]):
                     ran.append((cell, seed, stage))
             except Exception as err:  # a stage's error, after its retry, or an upstream's
-                broken = [u for u in UPSTREAM[stage] if (cell, seed, u) in failed]
+                graph = plans[cell].graph
+                broken = [u for u in graph[stage] if (cell, seed, u) in failed]
                 cause = f"skipped: upstream {broken[0]} failed" if broken else _first_line(err)
                 failed.add((cell, seed, stage))
                 failures.append(Failure(cell, seed, stage, cause))

@@ -43,6 +43,7 @@ from iamappo.stages import distill, imitate
 
 STAGE = "finetune"
 RULES = ("ce", "il")
+FROM_AT = ("no", "start", "candidate")
 AT_REWARDS = ("R+R_at", "R_at", "R+R_at+shape")
 
 
@@ -92,6 +93,14 @@ class FinetuneConfig(ConfigBase):
     best-scored actor (its weights and input statistics; the critic and the optimisers' state
     go on as they are)
     instead of the iterate just scored. False: the scores only pick the artifact."""
+    from_at: str = "no"
+    """What IA's fine-tuning takes from AT-MAPPO's pi_s (the ``finetune_ce`` artifact, pi_s
+    fine-tuned under the central rule), under rule ``il`` only: ``no``, nothing (the paper);
+    ``start``, the training starts from it instead of the distilled pi_s; ``candidate``, the
+    training starts from the distilled pi_s and AT's pi_s is one more candidate of
+    ``select_every``'s selection, scored on the same episodes and kept if it scores better
+    than every iterate. Either way the stage then waits for ``finetune_ce`` (a learner's
+    choice; docs/hierarchy.md)."""
 
     def validate(self) -> None:
         self.need(self.rule in RULES, "rule", f"must be one of {list(RULES)}")
@@ -103,6 +112,17 @@ class FinetuneConfig(ConfigBase):
             self.select_every > 0 or not self.select_restart,
             "select_restart",
             "needs the scores of select_every > 0 (set select_every, or select_restart=false)",
+        )
+        self.need(self.from_at in FROM_AT, "from_at", f"must be one of {list(FROM_AT)}")
+        self.need(
+            self.from_at == "no" or self.rule == "il",
+            "from_at",
+            "AT's pi_s is what rule 'ce' makes: only rule 'il' can take it (set from_at='no')",
+        )
+        self.need(
+            self.from_at != "candidate" or self.select_every > 0,
+            "from_at",
+            "'candidate' needs the scores of select_every > 0 (set select_every)",
         )
 
 
@@ -139,14 +159,18 @@ def train(
     imitate_dir: str | Path | None = None,
     resume: bool = False,
     progress: bool = True,
+    at_dir: str | Path | None = None,
 ) -> Path:
     """Fine-tune pi_s of ``distill_dir`` under the frozen rule; write its artifact
     (``artifact.json`` + ``weights.safetensors``).
 
-    ``imitate_dir`` (pi_f) is needed under rule ``il``. ``out_dir`` also holds ``checkpoints/``,
-    ``metrics.csv`` (``episode/R_at`` is the paper's Fig. 4b) and ``tensorboard/``. The critic
-    starts from scratch; the actor from pi_s. A directory that holds a run is refused unless
-    ``resume`` (TrainingError). Returns ``out_dir``.
+    ``imitate_dir`` (pi_f) is needed under rule ``il``; ``at_dir`` (an AT run fine-tuned from
+    the same pi_s under rule ``ce``) with ``from_at`` ``start`` or ``candidate``, and only
+    then. ``out_dir`` also holds ``checkpoints/``, ``metrics.csv`` (``episode/R_at`` is the
+    paper's Fig. 4b) and ``tensorboard/``. The critic starts from scratch; the actor from pi_s
+    (or, with ``from_at="start"``, the AT run's). With ``from_at="candidate"`` the record's
+    ``info.at`` holds the AT actor's score and whether it was kept. A directory that holds a
+    run is refused unless ``resume`` (TrainingError). Returns ``out_dir``.
     """
     out = Path(out_dir)
     student, student_artifact = distill.load(distill_dir)
@@ -156,8 +180,26 @@ def train(
     spec = student.spec()
     mappo = config.mappo.replace(hidden_sizes=tuple(spec["hidden_sizes"]), inputs=spec["inputs"])
     upstream = {"distill": student_artifact.identity(), **extra}
-    # mappo.actor_id: pi_s widened by each agent's one-hot, its new weights at zero
-    start = with_own_identity(student, env_config.num_agents) if mappo.actor_id else student
+    if (at_dir is not None) != (config.from_at != "no"):
+        raise ConfigError(
+            f"from_at={config.from_at!r} with at_dir={at_dir}: 'start' and 'candidate' need "
+            "the AT run's directory (at_dir), and only they take one"
+        )
+    at_actor = None
+    if at_dir is not None:
+        at_actor, at_artifact = load(at_dir, distill_dir, rule="ce", device=config.mappo.device)
+        upstream["finetune_ce"] = at_artifact.identity()
+    if config.from_at == "start":
+        student = at_actor
+        if student.own_id and not mappo.actor_id:
+            raise ConfigError(
+                f"mappo.actor_id=false, but the AT run {at_dir} it starts from has each "
+                "agent's identity: set mappo.actor_id=true (or from_at='no')"
+            )
+    # mappo.actor_id: pi_s widened by each agent's one-hot (new weights at zero), unless the
+    # actor it starts from has one already
+    widen = mappo.actor_id and not student.own_id
+    start = with_own_identity(student, env_config.num_agents) if widen else student
     meta = {
         "stage": STAGE,
         "config": config,
@@ -184,16 +226,23 @@ def train(
         select_every=config.select_every,
         select_restart=config.select_restart,
     )
+    kept = learner.actor
+    info = None if learner.selected is None else {"selected": learner.selected}
+    if config.from_at == "candidate" and at_actor is not None and select and info:
+        at_score = float(select(at_actor))
+        better = at_score > learner.selected["score"]  # a tie keeps IA's own iterate
+        info["at"] = {"score": at_score, "kept": better}
+        kept = at_actor if better else kept
     write_artifact(
         out,
         stage=STAGE,
         kind="actor",
-        files={WEIGHTS: state_bytes(learner.actor)},
+        files={WEIGHTS: state_bytes(kept)},
         config=config.to_dict(),
         upstream=upstream,
         env=env_config.to_dict(),
-        network=learner.actor.spec(),
-        info=None if learner.selected is None else {"selected": learner.selected},
+        network=kept.spec(),
+        info=info,
     )
     return out
 
