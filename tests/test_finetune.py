@@ -272,7 +272,7 @@ def test_ia_fine_tuning_can_start_from_at_and_records_it(tmp_path: Path) -> None
         FinetuneConfig(rule="il", from_at="candidate")
 
 
-@pytest.mark.parametrize("at_score, kept", [(1.0, True), (-10.0, False)])
+@pytest.mark.parametrize("at_score, kept", [(10.0, True), (3.0, False), (-10.0, False)])
 def test_at_as_a_candidate_is_kept_only_if_it_scores_best(
     at_score: float, kept: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -281,8 +281,11 @@ def test_at_as_a_candidate_is_kept_only_if_it_scores_best(
     at = finetune.train(config("ce"), student, tmp_path / "at", progress=False)
     at_weight = finetune.load(at, student, rule="ce")[0].mean.net[0].weight
 
-    def scores(*args: object, **kw: object):  # AT's actor scores at_score, every other -1
-        return lambda actor: at_score if torch.equal(actor.mean.net[0].weight, at_weight) else -1.0
+    def scores(*args: object, **kw: object):  # AT's actor scores at_score; the others 0, 1, ...
+        calls = iter(range(100))
+        return lambda actor: (
+            at_score if torch.equal(actor.mean.net[0].weight, at_weight) else float(next(calls))
+        )
 
     monkeypatch.setattr(finetune, "selection_score", scores)
     own = config("il", select_every=1, select_episodes=2)
@@ -290,8 +293,10 @@ def test_at_as_a_candidate_is_kept_only_if_it_scores_best(
     chosen = config("il", select_every=1, select_episodes=2, from_at="candidate")
     out = finetune.train(chosen, student, tmp_path / "ia", pi_f_dir, False, False, at)
     record = read_artifact(out)
+    assert TINY.num_iterations == 3  # so IA's own best is its last iterate, scored 3: 3.0 ties
     assert record.info["at"] == {"score": at_score, "kept": kept}
-    assert record.info["selected"] == read_artifact(alone).info["selected"]
+    assert record.info["selected"] == {"step": 3, "score": 3.0}  # a trained iterate, not pi_s
+    assert read_artifact(alone).info["selected"] == record.info["selected"]
     expected = at if kept else alone  # IA's own pick is the one its run alone makes
     assert record.files[WEIGHTS] == read_artifact(expected).files[WEIGHTS]
     # the training is the same run: AT as a candidate changes only which actor is kept

@@ -99,8 +99,9 @@ class FinetuneConfig(ConfigBase):
     ``start``, the training starts from it instead of the distilled pi_s; ``candidate``, the
     training starts from the distilled pi_s and AT's pi_s is one more candidate of
     ``select_every``'s selection, scored on the same episodes and kept if it scores better
-    than every iterate. Either way the stage then waits for ``finetune_ce`` (a learner's
-    choice; docs/hierarchy.md)."""
+    than every iterate (then the artifact is AT's actor, its own network: with or without the
+    identity, whatever ``mappo.actor_id`` says). Either way the stage then waits for
+    ``finetune_ce`` (a learner's choice; docs/hierarchy.md)."""
 
     def validate(self) -> None:
         self.need(self.rule in RULES, "rule", f"must be one of {list(RULES)}")
@@ -228,7 +229,8 @@ def train(
     )
     kept = learner.actor
     info = None if learner.selected is None else {"selected": learner.selected}
-    if config.from_at == "candidate" and at_actor is not None and select and info:
+    if config.from_at == "candidate":  # validate and the at_dir check guarantee these
+        assert at_actor is not None and select is not None and info is not None
         at_score = float(select(at_actor))
         better = at_score > learner.selected["score"]  # a tie keeps IA's own iterate
         info["at"] = {"score": at_score, "kept": better}
