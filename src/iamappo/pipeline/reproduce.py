@@ -30,7 +30,7 @@ import os
 import queue
 import signal
 import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -82,15 +82,16 @@ class Pipeline:
         self,
         name: str,
         config: Mapping[str, Any] | ConfigBase,
-        upstream: list[str],
         run: Callable[[Path, bool], Any],
+        upstream: Sequence[str] | None = None,
     ) -> Path:
         """Run stage ``name`` into ``root/name`` unless its record is current; return the dir.
 
         ``run(out_dir, resume)`` does the work and writes the record. ``upstream`` names the
-        stage directories it reads.
+        stage directories it reads (None: the stage's own in the preset's :attr:`Preset.graph`).
         """
         out = self.root / name
+        upstream = self.preset.graph[name] if upstream is None else upstream
         ids = {u: read_artifact(self.root / u).identity() for u in upstream}
         fresh = not out.exists()
         with holding(out):  # the stage's own lock too: a library call may write it directly
@@ -289,13 +290,13 @@ class Pipeline:
             return name, ran, failure
 
     def _teacher(self, name: str, config: teacher.TeacherConfig) -> Path:
-        upstream = list(self.preset.graph[name]) if config.division == "central" else []
+        upstream = self.preset.graph[name] if config.division == "central" else ()
         partners = [self.root / up for up in upstream]  # keyed by each record's formation
         return self.stage(
             name,
             config,
-            upstream,
             lambda out, resume: teacher.train(config, out, resume, self.progress, partners),
+            upstream,
         )
 
     def _distill(self) -> Path:
@@ -304,7 +305,6 @@ class Pipeline:
         return self.stage(
             "distill",
             config,
-            list(self.preset.graph["distill"]),
             lambda out, resume: distill.train(config, teachers, out, resume, self.progress),
         )
 
@@ -313,7 +313,6 @@ class Pipeline:
         return self.stage(
             "imitate",
             config,
-            list(self.preset.graph["imitate"]),
             lambda out, resume: imitate.train(
                 config, self.root / "distill", out, resume, self.progress
             ),
@@ -325,7 +324,6 @@ class Pipeline:
         return self.stage(
             name,
             config,
-            list(self.preset.graph[name]),
             lambda out, resume: finetune.train(
                 config, self.root / "distill", out, under, resume, self.progress, at
             ),
@@ -343,14 +341,13 @@ class Pipeline:
             write(result, out)
 
         config = evaluation_config(p.episodes, p.eval_seed, names)
-        return self.stage("evaluate", config, list(self.preset.graph["evaluate"]), run)
+        return self.stage("evaluate", config, run)
 
     def _report(self) -> Path:
         config = report_config(self.preset.name, self.preset.seed)
         return self.stage(
             "report",
             config,
-            list(self.preset.graph["report"]),
             lambda out, _: write_report(self.root, out, config, self.device),
         )
 

@@ -302,8 +302,7 @@ def _schedule(
                 if ray.get(done[0]):
                     ran.append((cell, seed, stage))
             except Exception as err:  # a stage's error, after its retry, or an upstream's
-                graph = plans[cell].graph
-                broken = [u for u in graph[stage] if (cell, seed, u) in failed]
+                broken = [u for u in plans[cell].graph[stage] if (cell, seed, u) in failed]
                 cause = f"skipped: upstream {broken[0]} failed" if broken else _first_line(err)
                 failed.add((cell, seed, stage))
                 failures.append(Failure(cell, seed, stage, cause))
