@@ -302,6 +302,20 @@ def test_at_as_a_candidate_is_kept_only_if_it_scores_best(
     # the training is the same run: AT as a candidate changes only which actor is kept
     rows = read_csv(out / "metrics.csv")["loss/policy"]
     assert rows == read_csv(tmp_path / "alone" / "metrics.csv")["loss/policy"]
+    # picked after both fine-tunings (the pipeline's select_il), the same artifact, with IA's
+    # own run in its upstream
+    picked = read_artifact(
+        finetune.select_il(chosen, student, pi_f_dir, alone, at, tmp_path / "picked")
+    )
+    assert (picked.files, picked.config, picked.info) == (record.files, record.config, record.info)
+    assert (picked.env, picked.network) == (record.env, record.network)
+    assert picked.upstream == record.upstream | {"finetune_il": read_artifact(alone).identity()}
+    with pytest.raises(ConfigError, match="only 'candidate' selects"):
+        finetune.select_il(own, student, pi_f_dir, alone, at, tmp_path / "no")
+    other = chosen.replace(select_episodes=3)
+    with pytest.raises(CheckpointError, match="another config than this one with from_at='no'"):
+        finetune.select_il(other, student, pi_f_dir, alone, at, tmp_path / "other")
+    assert not (tmp_path / "no").exists() and not (tmp_path / "other").exists()
 
 
 def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ from iamappo.cli import main
 from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact
 from iamappo.common.errors import CheckpointError, ConfigError, LockError, TrainingError
 from iamappo.common.lock import LOCK
+from iamappo.evaluation.aggregate import Cell, aggregate_cell
 from iamappo.evaluation.evaluate import evaluate_methods, read_metrics, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
@@ -146,13 +147,13 @@ def test_a_changed_parameter_reruns_its_stage_and_what_depends_on_it(
     assert pipeline.ran == list(STAGES[2:])
 
 
-def test_ia_fine_tuning_that_takes_at_waits_for_it_and_follows_its_changes(
+def test_ia_fine_tuning_that_starts_from_at_waits_for_it_and_follows_its_changes(
     smoke_run: Path, tmp_path: Path
 ) -> None:
     root = copy(smoke_run, tmp_path)
-    from_at = SMOKE.override({"finetune_il.from_at": "candidate"})
+    from_at = SMOKE.override({"finetune_il.from_at": "start"})
     assert from_at.graph["finetune_il"] == ("distill", "imitate", "finetune_ce")
-    assert SMOKE.graph == UPSTREAM  # the paper's start: IA's fine-tuning beside AT's
+    assert SMOKE.graph == UPSTREAM and from_at.stages == STAGES == SMOKE.stages
     # finetune_il now comes after every stage but evaluate and report: it has both CPUs
     assert alone("finetune_il", from_at.graph) and not alone("finetune_il")
     assert [stage_threads(n, 2, 2, from_at.graph) for n in STAGES] == [2, 2, 2, 1, 1, 2, 2, 2]
@@ -166,6 +167,55 @@ def test_ia_fine_tuning_that_takes_at_waits_for_it_and_follows_its_changes(
     pipeline = Pipeline(root, changed, progress=False)
     pipeline.run()
     assert pipeline.ran == ["finetune_ce", "finetune_il", "evaluate", "report"]
+
+
+def test_ia_fine_tuning_with_at_as_a_candidate_runs_beside_it_and_picks_after_both(
+    smoke_run: Path, tmp_path: Path
+) -> None:
+    root = copy(smoke_run, tmp_path)
+    candidate = SMOKE.override({"finetune_il.from_at": "candidate"})
+    assert candidate.graph["finetune_il"] == UPSTREAM["finetune_il"]
+    assert candidate.graph["select_il"] == ("distill", "imitate", "finetune_ce", "finetune_il")
+    assert candidate.graph["evaluate"] == ("distill", "imitate", "finetune_ce", "select_il")
+    assert candidate.stages == (*STAGES[:6], "select_il", *STAGES[6:])
+    # the fine-tunings share the CPUs as the paper's; the pick (1 s in smoke) has both
+    threads = [stage_threads(n, 2, 2, candidate.graph) for n in candidate.stages]
+    assert threads == [2, 2, 2, 1, 1, 1, 2, 2, 2]
+    assert candidate.eta_minutes(jobs=2) == pytest.approx(SMOKE.eta_minutes(jobs=2) + 1 / 60)
+    pipeline = Pipeline(root, candidate, progress=False, jobs=2)
+    pipeline.run()
+    # IA's fine-tuning is the paper's, cached; only the pick and what reads it run
+    assert pipeline.ran == ["select_il", "evaluate", "report"]
+    picked = read_artifact(root / "select_il")
+    trained = read_artifact(root / "finetune_il")
+    assert picked.upstream["finetune_il"] == trained.identity()
+    assert read_artifact(root / "evaluate").upstream["finetune_il"] == picked.identity()
+    assert Artifacts.in_run(root).finetune_il == root / "select_il"
+    again = Pipeline(root, candidate, progress=False)
+    again.run()
+    assert again.ran == []
+    cell = aggregate_cell(Cell("candidate", {}, {0: root, 1: root}), reps=10)  # it counts
+    assert cell["seeds"] == [0, 1] and cell["missing_seeds"] == []
+    shipped = export_policies(root, tmp_path / "shipped")  # the pick ships as the run's IA
+    assert Artifacts.in_run(shipped).finetune_il == shipped / "select_il"
+    assert read_artifact(shipped / "select_il").identity() == picked.identity()
+    kept = root / ("finetune_ce" if picked.info["at"]["kept"] else "finetune_il")
+    assert picked.files[WEIGHTS] == read_artifact(kept).files[WEIGHTS]
+    # a changed AT re-runs the pick, not IA's fine-tuning
+    changed = candidate.override({"finetune_ce.w_at": 2.0})
+    pipeline = Pipeline(root, changed, progress=False)
+    pipeline.run()
+    assert pipeline.ran == ["finetune_ce", "select_il", "evaluate", "report"]
+    # back to the paper's preset: the pick is not its IA any more
+    pipeline = Pipeline(root, SMOKE, progress=False)
+    pipeline.run()
+    assert pipeline.ran == ["finetune_ce", "evaluate", "report"]
+    assert Artifacts.in_run(root).finetune_il == root / "finetune_il"
+    export_policies(root, shipped)
+    assert Artifacts.in_run(shipped).finetune_il == shipped / "finetune_il"
+    assert read_artifact(root / "evaluate").upstream == {
+        name: read_artifact(smoke_run / name).identity() for name in UPSTREAM["evaluate"]
+    }
 
 
 def test_a_record_from_before_a_config_field_existed_is_still_cached(

@@ -32,8 +32,10 @@ def test_every_method_runs_on_the_shipped_policies() -> None:
 
 def test_the_shipped_metrics_are_those_of_the_shipped_policies() -> None:
     doc = read_metrics(policies_dir() / "evaluate")
-    for stage in STAGES[:-1]:
-        assert doc["artifacts"][stage] == read_artifact(policies_dir() / stage).identity(), stage
+    held = pretrained_artifacts().given()  # IA's pi_s: select_il's, where the run has it
+    assert set(held) == set(STAGES[:-1])
+    for field, where in held.items():
+        assert doc["artifacts"][field] == read_artifact(where).identity(), field
     assert read_artifact(policies_dir() / "evaluate").upstream == doc["artifacts"]
 
 

@@ -19,6 +19,7 @@ import torch
 pytest.importorskip("ray")
 pytest.importorskip("rliable")
 
+from iamappo.cli import main
 from iamappo.common.artifact import WEIGHTS, read_artifact
 from iamappo.common.errors import ConfigError
 from iamappo.pipeline.presets import STAGES, preset
@@ -117,6 +118,41 @@ def test_the_sweep_keeps_at_most_window_pipelines_in_flight_in_seed_order(
             s for kind, s, stage in fake.log[:start] if kind == "done" and stage == "report"
         }
         assert len(finished) == seed - window + 1
+
+
+def test_ia_keeping_ats_pi_s_is_a_stage_after_both_fine_tunings(tmp_path: Path) -> None:
+    fake = OrderedRay()
+    cells = grid_cells(())
+    plans = {cells[0].name: preset("smoke").override({"finetune_il.from_at": "candidate"})}
+    ran, failures = _schedule(fake, tmp_path, plans, cells, [0, 1], 1, False, "cpu", 2)
+    submitted = [stage for kind, seed, stage in fake.log if kind == "submit" and seed == 0]
+    assert failures == [] and len(ran) == 2 * len(submitted)
+    assert submitted == [*STAGES[:6], "select_il", *STAGES[6:]]
+
+
+class OneSeedRay(OrderedRay):
+    """:class:`OrderedRay` with the calls :func:`sweep` makes around the scheduler."""
+
+    def init(self, **_: object) -> None:
+        pass
+
+    def nodes(self) -> list[dict]:
+        return [{"Alive": True, "Resources": {"CPU": 2.0}}]
+
+    def shutdown(self) -> None:
+        pass
+
+
+def test_a_sweep_of_one_seed_runs_it_and_aggregates_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    monkeypatch.setattr("iamappo.pipeline.sweep._ray", OneSeedRay)
+    result = sweep(tmp_path / "one", "smoke", [0], progress=False, reps=REPS)
+    assert result.failures == [] and len(result.ran) == len(STAGES)
+    assert result.aggregate is None and not (tmp_path / "one" / "aggregate").exists()
+    args = ["sweep", "--preset", "smoke", "--seeds", "0", "--out", str(tmp_path / "cli")]
+    assert main(args) == 0
+    assert "one seed: no aggregate" in capsys.readouterr().out
 
 
 def test_a_sweep_runs_every_stage_of_every_seed_and_aggregates(smoke_sweep) -> None:

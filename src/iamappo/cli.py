@@ -276,6 +276,8 @@ def _sweep(args: argparse.Namespace) -> None:
         print(f"failed: cell {f.cell} seed {f.seed} stage {f.stage}: {f.error}", file=sys.stderr)
     if result.aggregate is not None:
         print(f"wrote {result.aggregate / 'aggregate.md'} (aggregate.json and figures beside it)")
+    elif len(args.seeds) < 2:
+        print("one seed: no aggregate (it needs at least 2 seeds)")
     if result.failures:
         raise TrainingError(f"{len(result.failures)} stage(s) failed (listed above)")
 

@@ -41,7 +41,7 @@ from iamappo.common.files import write_atomic
 from iamappo.common.runlog import read_csv
 from iamappo.env.core import EVENTS, TERMS
 from iamappo.evaluation.evaluate import GROUP_FIELDS, read_metrics
-from iamappo.evaluation.methods import METHODS, PAPER_METHODS
+from iamappo.evaluation.methods import METHODS, PAPER_METHODS, Artifacts
 from iamappo.evaluation.plots import smooth
 from iamappo.evaluation.report import ACTION_WORDS, PAIR_CLAIMS, RAN_WORST, r_at_trend
 
@@ -227,11 +227,15 @@ def _trim_mean(x: np.ndarray, axis: int | None) -> np.ndarray:
 
 def _current_metrics(run: Path) -> dict[str, Any]:
     """The evaluation of a run, if it evaluated the artifacts the run holds now (an evaluation
-    whose upstream stage was since replaced or broken is refused: CheckpointError)."""
+    whose upstream stage was since replaced or broken is refused: CheckpointError). Its record
+    names each artifact by the field it filled (IA's pi_s: ``select_il``'s where the run has
+    it; :meth:`Artifacts.in_run`)."""
     record = read_artifact(run / "evaluate")
+    held = Artifacts.in_run(run).given()
     for name, identity in record.upstream.items():
-        if read_artifact(run / name).identity() != identity:
-            raise CheckpointError(f"{run / 'evaluate'} evaluated another {name} than {run / name}")
+        where = held.get(name) or run / name
+        if read_artifact(where).identity() != identity:
+            raise CheckpointError(f"{run / 'evaluate'} evaluated another {name} than {where}")
     return read_metrics(run / "evaluate")
 
 

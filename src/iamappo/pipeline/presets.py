@@ -12,7 +12,7 @@ from iamappo.common.errors import ConfigError
 from iamappo.env.config import FMAConfig
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.stages.distill import DistillConfig
-from iamappo.stages.finetune import FinetuneConfig
+from iamappo.stages.finetune import SELECT_IL, FinetuneConfig
 from iamappo.stages.imitate import ImitateConfig
 from iamappo.stages.teacher import TeacherConfig
 
@@ -119,22 +119,41 @@ class Preset:
 
     @property
     def graph(self) -> dict[str, tuple[str, ...]]:
-        """The stage directories each stage reads under this preset: :data:`UPSTREAM`, and
-        ``finetune_ce`` for ``finetune_il`` when IA's fine-tuning takes AT's pi_s
-        (``finetune_il.from_at``)."""
-        if self.finetune_il.from_at != "no":
-            return UPSTREAM | {"finetune_il": (*UPSTREAM["finetune_il"], "finetune_ce")}
-        return dict(UPSTREAM)
+        """The stage directories each stage reads under this preset, in the order they run:
+        :data:`UPSTREAM`, with what IA's fine-tuning takes from AT's pi_s
+        (``finetune_il.from_at``): under ``start``, ``finetune_il`` reads ``finetune_ce``;
+        under ``candidate``, the two fine-tunings stay side by side and stage ``select_il``
+        (:func:`~iamappo.stages.finetune.select_il`) after both picks IA's pi_s, which
+        ``evaluate`` reads instead of ``finetune_il``'s."""
+        graph = dict(UPSTREAM)
+        if self.finetune_il.from_at == "start":
+            graph["finetune_il"] = (*UPSTREAM["finetune_il"], "finetune_ce")
+        if self.finetune_il.from_at != "candidate":
+            return graph
+        ordered = {}
+        for name, upstream in graph.items():
+            ordered[name] = upstream
+            if name == "evaluate":
+                ordered[name] = tuple(SELECT_IL if u == "finetune_il" else u for u in upstream)
+            if name == "finetune_il":
+                ordered[SELECT_IL] = (*UPSTREAM["finetune_il"], "finetune_ce", "finetune_il")
+        return ordered
+
+    @property
+    def stages(self) -> tuple[str, ...]:
+        """This preset's stage directories, in the order they run: :data:`STAGES`, and
+        ``select_il`` after ``finetune_il`` under ``finetune_il.from_at="candidate"``."""
+        return tuple(self.graph)
 
     def eta_minutes(self, jobs: int = 1) -> float:
         """The preset's rough wall time in minutes on 2 CPU cores, its stages one after the
         other (``jobs=1``) or side by side: then the longest chain of its :attr:`graph`, each
         stage that shares the CPUs :data:`ONE_THREAD` times slower on its one core (a stage
         that runs :func:`alone` has both)."""
-        if jobs == 1:
-            return math.fsum(self.seconds.values()) / 60
         graph, done = self.graph, {}
-        for name in STAGES:  # in order: every stage's upstream comes before it
+        if jobs == 1:
+            return math.fsum(self.seconds[name] for name in graph) / 60
+        for name in graph:  # in order: every stage's upstream comes before it
             start = max((done[u] for u in graph[name]), default=0.0)
             own = 1.0 if alone(name, graph) else ONE_THREAD
             done[name] = start + self.seconds[name] * own
@@ -179,8 +198,8 @@ def _preset(
     )
 
 
-def _seconds(*values: float) -> dict[str, float]:
-    return dict(zip(STAGES, values, strict=True))
+def _seconds(*values: float, select_il: float) -> dict[str, float]:
+    return dict(zip(STAGES, values, strict=True)) | {SELECT_IL: select_il}
 
 
 STAGES = (
@@ -205,7 +224,8 @@ UPSTREAM: dict[str, tuple[str, ...]] = {
     "evaluate": ("distill", "imitate", "finetune_ce", "finetune_il"),
     "report": ("evaluate",),
 }
-"""The stage directories each stage reads: what must be finished before it starts."""
+"""The stage directories each stage reads: what must be finished before it starts (a preset's
+own is :attr:`Preset.graph`)."""
 
 
 def upstream_of(name: str, graph: Mapping[str, tuple[str, ...]] = UPSTREAM) -> set[str]:
@@ -223,7 +243,7 @@ def alone(name: str, graph: Mapping[str, tuple[str, ...]] = UPSTREAM) -> bool:
     :data:`UPSTREAM`, the teachers, distill, evaluate and report. Such a stage takes every CPU;
     the others share them."""
     before = upstream_of(name, graph)
-    return all(s in before or name in upstream_of(s, graph) for s in STAGES if s != name)
+    return all(s in before or name in upstream_of(s, graph) for s in graph if s != name)
 
 
 def stage_threads(
@@ -254,7 +274,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(dagger_rounds=4, dagger_episodes=128),
         finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
-        seconds=_seconds(380, 385, 440, 120, 600, 600, 50, 30),
+        seconds=_seconds(380, 385, 440, 120, 600, 600, 50, 30, select_il=10),
         open_points_il=True,
     ),
     "quick": _preset(
@@ -276,7 +296,7 @@ PRESETS: dict[str, Preset] = {
         # mean action")
         finetune_mappo={"total_env_steps": 200_000, "init_log_std": math.log(0.3)},
         episodes=300,
-        seconds=_seconds(143, 171, 64, 22, 74, 80, 31, 18),
+        seconds=_seconds(143, 171, 64, 22, 74, 80, 31, 18, select_il=5),
     ),
     "smoke": _preset(
         "smoke",
@@ -303,7 +323,7 @@ PRESETS: dict[str, Preset] = {
             "update_epochs": 2,
         },
         episodes=16,
-        seconds=_seconds(2, 2, 2, 1, 2, 2, 2, 8),
+        seconds=_seconds(2, 2, 2, 1, 2, 2, 2, 8, select_il=1),
     ),
 }
 """``smoke`` checks the pipeline in seconds (numbers mean nothing); ``quick`` finishes in minutes

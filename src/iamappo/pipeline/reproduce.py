@@ -6,7 +6,8 @@ Stages, each in its own directory under the run root::
     ->  report
 
 (the F8 teacher learns under the central rule with the F4 teacher as its partner, so it comes
-second).
+second), and ``select_il`` before ``evaluate`` when IA's fine-tuning takes AT's pi_s as a
+candidate (:attr:`~iamappo.pipeline.presets.Preset.graph`).
 
 A stage is cached by its record (``artifact.json``, :mod:`iamappo.common.artifact`): it is
 trusted when the record reads back with every file's sha256 intact, its ``config`` is the one
@@ -47,7 +48,7 @@ from iamappo.env.config import task_overrides
 from iamappo.evaluation.evaluate import evaluate_methods, evaluation_config, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
-from iamappo.pipeline.presets import STAGES, Preset, preset, stage_threads
+from iamappo.pipeline.presets import SELECT_IL, Preset, preset, stage_threads
 from iamappo.stages import distill, finetune, imitate, teacher
 
 log = logging.getLogger(__name__)
@@ -83,16 +84,18 @@ class Pipeline:
         name: str,
         config: Mapping[str, Any] | ConfigBase,
         run: Callable[[Path, bool], Any],
-        upstream: Sequence[str] | None = None,
+        upstream: Sequence[str] | Mapping[str, str] | None = None,
     ) -> Path:
         """Run stage ``name`` into ``root/name`` unless its record is current; return the dir.
 
         ``run(out_dir, resume)`` does the work and writes the record. ``upstream`` names the
-        stage directories it reads (None: the stage's own in the preset's :attr:`Preset.graph`).
+        stage directories it reads (None: the stage's own in the preset's :attr:`Preset.graph`),
+        or maps each name its record keeps an upstream under to the directory read.
         """
         out = self.root / name
         upstream = self.preset.graph[name] if upstream is None else upstream
-        ids = {u: read_artifact(self.root / u).identity() for u in upstream}
+        named = upstream if isinstance(upstream, Mapping) else {u: u for u in upstream}
+        ids = {key: read_artifact(self.root / u).identity() for key, u in named.items()}
         fresh = not out.exists()
         with holding(out):  # the stage's own lock too: a library call may write it directly
             if has_artifact(out):
@@ -182,8 +185,8 @@ class Pipeline:
         so that stages of one run can run side by side in several processes (``iamappo sweep``;
         each still holds its own stage's lock). True if it ran, False if its record was
         current."""
-        if name not in STAGES:
-            raise ConfigError(f"stage {name!r}: expected one of {list(STAGES)}")
+        if name not in self.preset.stages:
+            raise ConfigError(f"stage {name!r}: expected one of {list(self.preset.stages)}")
         self._mark()
         before = len(self.ran)
         self._steps()[name]()
@@ -198,13 +201,14 @@ class Pipeline:
             "imitate": self._imitate,
             "finetune_ce": lambda: self._finetune("finetune_ce", p.finetune_ce),
             "finetune_il": lambda: self._finetune("finetune_il", p.finetune_il),
+            SELECT_IL: self._select_il,
             "evaluate": self._evaluate,
             "report": self._report,
         }
 
     def _run_stages(self) -> dict[str, Path]:
         p, steps = self.preset, self._steps()
-        total = sum(p.seconds.get(name, 1.0) for name in STAGES)
+        total = sum(p.seconds.get(name, 1.0) for name in p.stages)
         with tqdm(
             total=total,
             disable=not self.progress,
@@ -216,11 +220,11 @@ class Pipeline:
             if self.jobs > 1:
                 self._run_side_by_side(bar)
             else:
-                for name in STAGES:
+                for name in p.stages:
                     bar.set_description_str(f"reproduce {p.name}, stage {name}")
                     steps[name]()
                     bar.update(p.seconds.get(name, 1.0))
-        return {name: self.root / name for name in STAGES}
+        return {name: self.root / name for name in p.stages}
 
     def _run_side_by_side(self, bar: tqdm) -> None:
         """Every stage in its own process, up to ``jobs`` at once, each started as soon as its
@@ -230,7 +234,7 @@ class Pipeline:
         context = multiprocessing.get_context("spawn")
         cpus = len(os.sched_getaffinity(0))
         results = context.Queue()
-        todo, finished, graph = list(STAGES), set(), self.preset.graph
+        todo, finished, graph = list(self.preset.stages), set(), self.preset.graph
         running: dict[str, multiprocessing.process.BaseProcess] = {}
         previous = signal.signal(signal.SIGTERM, _interrupt)  # so that `finally` stops them
         try:
@@ -320,6 +324,8 @@ class Pipeline:
 
     def _finetune(self, name: str, config: finetune.FinetuneConfig) -> Path:
         under = self.root / "imitate" if config.rule == "il" else None
+        if config.from_at == "candidate":  # trained as the paper's, picked by select_il
+            config = config.replace(from_at="no")
         at = self.root / "finetune_ce" if config.from_at != "no" else None
         return self.stage(
             name,
@@ -329,9 +335,25 @@ class Pipeline:
             ),
         )
 
+    def _select_il(self) -> Path:
+        config, r = self.preset.finetune_il, self.root
+        return self.stage(
+            SELECT_IL,
+            config,
+            lambda out, _: finetune.select_il(
+                config, r / "distill", r / "imitate", r / "finetune_il", r / "finetune_ce", out
+            ),
+        )
+
     def _evaluate(self) -> Path:
         p = self.preset
-        artifacts = Artifacts.in_run(self.root)
+        left = self.root / SELECT_IL
+        if SELECT_IL not in p.graph and left.is_dir():  # another preset's IA, not this one's
+            with holding(left):
+                self._restart(left)
+        # its record names each artifact by the field it fills: IA's pi_s is "finetune_il"
+        upstream = {("finetune_il" if u == SELECT_IL else u): u for u in p.graph["evaluate"]}
+        artifacts = Artifacts(**{field: self.root / u for field, u in upstream.items()})
         names = list(METHODS)
 
         def run(out: Path, resume: bool) -> None:
@@ -341,7 +363,7 @@ class Pipeline:
             write(result, out)
 
         config = evaluation_config(p.episodes, p.eval_seed, names)
-        return self.stage("evaluate", config, run)
+        return self.stage("evaluate", config, run, upstream)
 
     def _report(self) -> Path:
         config = report_config(self.preset.name, self.preset.seed)

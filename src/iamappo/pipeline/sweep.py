@@ -43,7 +43,7 @@ from iamappo.common.errors import ConfigError
 from iamappo.common.files import write_atomic
 from iamappo.common.lock import hold
 from iamappo.evaluation.aggregate import INSTALL, REPS, SWEEP_FILE, aggregate
-from iamappo.pipeline.presets import STAGES, Preset, preset
+from iamappo.pipeline.presets import Preset, preset
 
 log = logging.getLogger(__name__)
 
@@ -62,8 +62,9 @@ class SweepCell:
 
 @dataclasses.dataclass(frozen=True)
 class SweepResult:
-    """What a sweep did: its aggregate (None when a cell has fewer than 2 finished seeds), the
-    stages that ran (the others were cached), the failures, and the wall time."""
+    """What a sweep did: its aggregate (None for a sweep of one seed, or when a cell has fewer
+    than 2 finished seeds), the stages that ran (the others were cached), the failures, and the
+    wall time."""
 
     aggregate: Path | None
     ran: list[tuple[str, int, str]]  # (cell, seed, stage)
@@ -238,13 +239,16 @@ def sweep(
         ray.shutdown()
     for f in failures:
         log.warning("cell %s seed %d stage %s: %s", f.cell, f.seed, f.stage, f.error)
+    summary: Path | None = None
+    if len(seeds) < 2:  # a sweep of one seed runs its pipeline; there is nothing to aggregate
+        log.info("one seed: no aggregate (it needs at least 2 seeds)")
+        return SweepResult(summary, ran, failures, time.perf_counter() - start)
     try:
-        summary: Path | None = aggregate(root, reps=reps)
+        summary = aggregate(root, reps=reps)
     except ConfigError as err:
         if not failures:
             raise
         log.warning("no aggregate: %s", err)
-        summary = None
     return SweepResult(summary, ran, failures, time.perf_counter() - start)
 
 
@@ -277,17 +281,17 @@ def _schedule(
         run = root / cell.dir / f"seed-{seed}"
         seeded = plans[cell.name].with_seed(seed)
         by_stage: dict[str, Any] = {}
-        for stage in STAGES:
-            deps = [by_stage[u] for u in seeded.graph[stage]]
+        for stage, upstream in seeded.graph.items():
+            deps = [by_stage[u] for u in upstream]
             by_stage[stage] = task.remote(str(run), seeded, stage, device, *deps)
             refs[by_stage[stage]] = (cell.name, seed, stage)
-        left[(cell.name, seed)] = len(STAGES)
+        left[(cell.name, seed)] = len(by_stage)
 
     failed: set[tuple[str, int, str]] = set()
     failures: list[Failure] = []
     ran: list[tuple[str, int, str]] = []
     with tqdm(
-        total=len(queue) * len(STAGES),
+        total=sum(len(plans[cell.name].stages) for cell, _ in queue),
         disable=not progress,
         desc="sweep",
         unit="stage",

@@ -14,11 +14,16 @@ or R_at alone.
     checkpoints/          the resumable run's checkpoints
     metrics.csv           one row per MAPPO iteration; ``episode/R_at`` is the paper's Fig. 4b
     tensorboard/          the same
+
+``select_il`` writes IA's pi_s of ``from_at="candidate"`` from two finished fine-tunings (the
+pipeline runs them side by side and this after both): an artifact as ``train``'s, without the
+run's files.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +50,9 @@ STAGE = "finetune"
 RULES = ("ce", "il")
 FROM_AT = ("no", "start", "candidate")
 AT_REWARDS = ("R+R_at", "R_at", "R+R_at+shape")
+SELECT_IL = "select_il"
+"""The reproduce run's directory of :func:`select_il`'s artifact, IA's pi_s under
+``from_at="candidate"`` (a stage of its own, after both fine-tunings)."""
 
 
 def _default_mappo() -> MAPPOConfig:
@@ -207,13 +215,9 @@ def train(
         "env": env_config,
         "upstream": upstream,
     }
-    select = None
-    if config.select_every:  # a rule of its own: the training's is left as it is
-        own_rule = frozen_rule(config.rule, distill_dir, imitate_dir, config.mappo.device)[0]
-        seed = SELECT_SEED + config.mappo.seed
-        select = selection_score(
-            env_config, own_rule, config.select_episodes, seed, config.mappo.device
-        )
+    select = (
+        _selection(config, env_config, distill_dir, imitate_dir) if config.select_every else None
+    )
     learner = train_mappo(
         env_config,
         mappo,
@@ -231,10 +235,35 @@ def train(
     info = None if learner.selected is None else {"selected": learner.selected}
     if config.from_at == "candidate":  # validate and the at_dir check guarantee these
         assert at_actor is not None and select is not None and info is not None
-        at_score = float(select(at_actor))
-        better = at_score > learner.selected["score"]  # a tie keeps IA's own iterate
-        info["at"] = {"score": at_score, "kept": better}
-        kept = at_actor if better else kept
+        kept, info = _at_or_own(kept, info, at_actor, select)
+    _write(out, config, kept, upstream, env_config, info)
+    return out
+
+
+def _selection(
+    config: FinetuneConfig,
+    env_config: FMAConfig,
+    distill_dir: str | Path,
+    imitate_dir: str | Path | None,
+) -> Callable[[GaussianActor], float]:
+    """The score of ``select_every``'s selection: ``select_episodes`` episodes of seed
+    :data:`SELECT_SEED` + ``mappo.seed`` under a frozen rule of its own (a training's is left
+    as it is)."""
+    device = config.mappo.device
+    rule = frozen_rule(config.rule, distill_dir, imitate_dir, device)[0]
+    seed = SELECT_SEED + config.mappo.seed
+    return selection_score(env_config, rule, config.select_episodes, seed, device)
+
+
+def _write(
+    out: str | Path,
+    config: FinetuneConfig,
+    kept: GaussianActor,
+    upstream: dict[str, dict[str, Any]],
+    env_config: FMAConfig,
+    info: dict[str, Any] | None,
+) -> None:
+    """The stage's artifact: ``kept``'s weights and its record."""
     write_artifact(
         out,
         stage=STAGE,
@@ -246,7 +275,64 @@ def train(
         network=kept.spec(),
         info=info,
     )
-    return out
+
+
+def _at_or_own(
+    own: GaussianActor,
+    info: dict[str, Any],
+    at_actor: GaussianActor,
+    select: Callable[[GaussianActor], float],
+) -> tuple[GaussianActor, dict[str, Any]]:
+    """(the kept actor, its record's info) of ``from_at="candidate"``: AT's actor scored by
+    ``select``, kept if strictly better than IA's pick ``own`` of ``info["selected"]`` (a tie
+    keeps IA's own)."""
+    at_score = float(select(at_actor))
+    better = at_score > info["selected"]["score"]
+    return (at_actor if better else own), info | {"at": {"score": at_score, "kept": better}}
+
+
+def select_il(
+    config: FinetuneConfig,
+    distill_dir: str | Path,
+    imitate_dir: str | Path,
+    own_dir: str | Path,
+    at_dir: str | Path,
+    out_dir: str | Path,
+) -> Path:
+    """IA's pi_s under ``from_at="candidate"`` from two finished fine-tunings, so that they
+    can run side by side (the pipeline's stage ``select_il``): ``own_dir``, IA's, trained as
+    ``config`` with ``from_at="no"``, and ``at_dir``, AT's from the same pi_s.
+
+    AT's pi_s is scored under pi_f on the selection episodes of IA's training and kept if it
+    scores better than IA's pick: the artifact written into ``out_dir`` is the one
+    ``train(config, ..., at_dir=at_dir)`` writes (the same weights, config and ``info``),
+    its upstream naming IA's run (``finetune_il``) besides. Refuses an ``own_dir`` trained
+    under another config (CheckpointError). Returns ``out_dir``.
+    """
+    if config.from_at != "candidate":
+        raise ConfigError(
+            f"from_at={config.from_at!r}: only 'candidate' selects between IA's fine-tuned "
+            "pi_s and AT's (set from_at='candidate')"
+        )
+    device = config.mappo.device
+    own, own_artifact = load(own_dir, distill_dir, imitate_dir, rule="il", device=device)
+    trained = config.replace(from_at="no")
+    if FinetuneConfig.from_dict(own_artifact.config) != trained:
+        raise CheckpointError(
+            f"{own_dir} was fine-tuned under another config than this one with "
+            f"from_at='no' ({trained.to_dict()}): pass the IA run fine-tuned so, or fine-tune "
+            "it again"
+        )
+    at_actor, at_artifact = load(at_dir, distill_dir, rule="ce", device=device)
+    env_config = FMAConfig.from_dict(own_artifact.env or {})
+    select = _selection(config, env_config, distill_dir, imitate_dir)
+    kept, info = _at_or_own(own, own_artifact.info, at_actor, select)
+    upstream = own_artifact.upstream | {
+        "finetune_ce": at_artifact.identity(),
+        "finetune_il": own_artifact.identity(),
+    }
+    _write(out_dir, config, kept, upstream, env_config, info)
+    return Path(out_dir)
 
 
 def load(
