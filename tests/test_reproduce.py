@@ -293,14 +293,19 @@ def test_a_stage_nothing_can_run_beside_takes_every_cpu() -> None:
     assert stage_threads("imitate", 1, 2) == 1
 
 
-def test_only_the_paper_presets_ia_fine_tuning_can_open_a_point() -> None:
-    # measured over five seeds (docs/assumptions.md, "opening a point in fine-tuning"): adopted
-    # for the paper preset's finetune_il, not for its finetune_ce nor at the quick budget
-    paper = PRESETS["paper"]
-    assert paper.finetune_il.reward == "R+R_at+shape" and paper.finetune_il.mappo.actor_id
-    assert paper.finetune_il.mappo.replace(actor_id=False) == paper.finetune_ce.mappo
-    for name, config in [("paper", paper.finetune_ce), ("quick", PRESETS["quick"].finetune_il)]:
-        assert (config.reward, config.mappo.actor_id) == ("R+R_at", False), name
+def test_only_the_paper_preset_opens_points_and_lets_ia_keep_ats_pi_s() -> None:
+    # measured over five seeds (docs/assumptions.md, "opening a point in fine-tuning", "IA's
+    # fine-tuning and AT's pi_s", "replay memory B"): adopted together for the paper preset,
+    # not at the quick budget
+    paper, quick = PRESETS["paper"], PRESETS["quick"]
+    for config in (paper.finetune_ce, paper.finetune_il):
+        assert config.reward == "R+R_at+shape" and config.mappo.actor_id
+    assert paper.finetune_il.replace(rule="ce", from_at="no") == paper.finetune_ce
+    assert paper.finetune_il.from_at == "candidate" and paper.distill.collect == "central"
+    assert "select_il" in paper.stages and "select_il" not in quick.stages
+    for config in (quick.finetune_ce, quick.finetune_il):
+        assert (config.reward, config.mappo.actor_id, config.from_at) == ("R+R_at", False, "no")
+    assert quick.distill.collect == "fixed"
 
 
 def test_seeds_reach_every_stage() -> None:

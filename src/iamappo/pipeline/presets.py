@@ -170,14 +170,15 @@ def _preset(
     finetune_mappo: dict,
     episodes: int,
     seconds: dict[str, float],
-    open_points_il: bool = False,
+    open_points: bool = False,
+    ia_takes_at: str = "no",
 ) -> Preset:
     tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
     finetune = {"mappo": tuned, "select_every": SELECT_EVERY, "select_episodes": SELECT_EPISODES}
-    # open_points_il: IA's fine-tuning adds the shape term to its reward and each agent's own
+    # open_points: both fine-tunings add the shape term to their reward and each agent's own
     # identity to pi_s (docs/assumptions.md, "opening a point in fine-tuning")
     opening = {"reward": "R+R_at+shape", "mappo": tuned.replace(actor_id=True)}
-    finetune_il = finetune | opening if open_points_il else finetune
+    finetune = finetune | opening if open_points else finetune
     return Preset(
         name=name,
         teacher8=TeacherConfig(
@@ -192,7 +193,9 @@ def _preset(
         distill=distill,
         imitate=imitate,
         finetune_ce=FinetuneConfig(rule="ce", **finetune),
-        finetune_il=FinetuneConfig(rule="il", **finetune_il),
+        # ia_takes_at: what IA's fine-tuning takes from AT's pi_s (docs/assumptions.md, "IA's
+        # fine-tuning and AT's pi_s")
+        finetune_il=FinetuneConfig(rule="il", from_at=ia_takes_at, **finetune),
         episodes=episodes,
         seconds=seconds,
     )
@@ -270,12 +273,17 @@ PRESETS: dict[str, Preset] = {
         env=_TASK,
         teacher8=MAPPOConfig(total_env_steps=1_000_000, inputs="relative"),
         teacher4=MAPPOConfig(total_env_steps=1_000_000),
-        distill=DistillConfig(inputs="relative", dagger_rounds=2, dagger_episodes=64),
+        # collect="central": the student distilled on the hierarchy's own states
+        # (docs/assumptions.md, "replay memory B")
+        distill=DistillConfig(
+            inputs="relative", dagger_rounds=2, dagger_episodes=64, collect="central"
+        ),
         imitate=ImitateConfig(dagger_rounds=4, dagger_episodes=128),
         finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
-        seconds=_seconds(380, 385, 440, 120, 600, 600, 50, 30, select_il=10),
-        open_points_il=True,
+        seconds=_seconds(280, 290, 270, 80, 410, 440, 35, 15, select_il=6),
+        open_points=True,
+        ia_takes_at="candidate",
     ),
     "quick": _preset(
         "quick",
