@@ -313,7 +313,7 @@ def test_at_as_a_candidate_is_kept_only_if_it_scores_best(
     with pytest.raises(ConfigError, match="only 'candidate' selects"):
         finetune.select_il(own, student, pi_f_dir, alone, at, tmp_path / "no")
     other = chosen.replace(select_episodes=3)
-    with pytest.raises(CheckpointError, match="another config than this one with from_at='no'"):
+    with pytest.raises(CheckpointError, match=r"from_at='no' \(select_episodes: 2 there, 3 here"):
         finetune.select_il(other, student, pi_f_dir, alone, at, tmp_path / "other")
     assert not (tmp_path / "no").exists() and not (tmp_path / "other").exists()
 

@@ -9,7 +9,8 @@ from iamappo.cli import main
 from iamappo.common.artifact import read_artifact
 from iamappo.common.errors import CheckpointError
 from iamappo.evaluation.evaluate import evaluate_methods, read_metrics
-from iamappo.evaluation.shipped import STAGES, policies_dir, pretrained_artifacts
+from iamappo.evaluation.shipped import policies_dir, pretrained_artifacts
+from iamappo.stages.finetune import SELECT_IL
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -32,8 +33,9 @@ def test_every_method_runs_on_the_shipped_policies() -> None:
 
 def test_the_shipped_metrics_are_those_of_the_shipped_policies() -> None:
     doc = read_metrics(policies_dir() / "evaluate")
-    held = pretrained_artifacts().given()  # IA's pi_s: select_il's, where the run has it
-    assert set(held) == set(STAGES[:-1])
+    held = pretrained_artifacts().given()
+    # IA's pi_s is select_il's: the paper preset's IA keeps AT's pi_s where it scores better
+    assert held["finetune_il"] == policies_dir() / SELECT_IL
     for field, where in held.items():
         assert doc["artifacts"][field] == read_artifact(where).identity(), field
     assert read_artifact(policies_dir() / "evaluate").upstream == doc["artifacts"]

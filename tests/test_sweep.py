@@ -69,11 +69,12 @@ def test_parse_seeds_and_grids() -> None:
 
 class OrderedRay:
     """Ray's three calls that the scheduler uses, finishing tasks in the order they were
-    submitted, with a log of ("submit" | "done", seed, stage)."""
+    submitted, with a log of ("submit" | "done", seed, stage) and each task's dependencies."""
 
     def __init__(self) -> None:
         self.log: list[tuple[str, int, str]] = []
         self.tasks: dict[int, tuple[int, str]] = {}
+        self.deps: dict[tuple[int, str], set[tuple[int, str]]] = {}
 
     def remote(self, **_: object):
         def wrap(_fn):
@@ -81,10 +82,11 @@ class OrderedRay:
 
             class Task:
                 @staticmethod
-                def remote(run: str, _preset, stage: str, _device, *_deps) -> int:
+                def remote(run: str, _preset, stage: str, _device, *deps: int) -> int:
                     seed = int(Path(run).name.removeprefix("seed-"))
                     ref = len(fake.tasks)
                     fake.tasks[ref] = (seed, stage)
+                    fake.deps[seed, stage] = {fake.tasks[d] for d in deps}
                     fake.log.append(("submit", seed, stage))
                     return ref
 
@@ -128,6 +130,11 @@ def test_ia_keeping_ats_pi_s_is_a_stage_after_both_fine_tunings(tmp_path: Path) 
     submitted = [stage for kind, seed, stage in fake.log if kind == "submit" and seed == 0]
     assert failures == [] and len(ran) == 2 * len(submitted)
     assert submitted == [*STAGES[:6], "select_il", *STAGES[6:]]
+    for seed in (0, 1):  # Ray starts a task once the tasks it is given have finished
+        both = {(seed, "finetune_ce"), (seed, "finetune_il")}
+        assert both <= fake.deps[seed, "select_il"] and not both & fake.deps[seed, "finetune_il"]
+        assert (seed, "select_il") in fake.deps[seed, "evaluate"]
+        assert (seed, "finetune_il") not in fake.deps[seed, "evaluate"]
 
 
 class OneSeedRay(OrderedRay):

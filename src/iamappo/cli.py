@@ -870,9 +870,9 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
         type=_at_least(1),
         default=1,
         help="stages run side by side, each in its own process with CPUs/JOBS torch threads "
-        "(teacher8 with teacher4, finetune_ce with imitate and finetune_il; distill, evaluate "
-        "and report, which nothing can run beside, with every CPU); 2 on a 2-core machine "
-        "takes about two thirds of the time of 1",
+        "(finetune_ce with imitate and finetune_il; the teachers, one after the other, "
+        "distill, select_il, evaluate and report, which nothing can run beside, with every "
+        "CPU); 2 on a 2-core machine takes about 83 %% of the time of 1 at the paper preset",
     )
     _task_arg(p)
     _device(p, what="every stage trains and evaluates on")

@@ -340,7 +340,7 @@ def check_compatible(saved: dict[str, Any], current: dict[str, Any], what: str =
     Nested dicts are compared key by key (reported as ``outer.inner``); other values compare equal
     when ``==`` holds, lists and tuples alike, nan equal to nan, a bool never equal to a number.
     """
-    diffs = _differences(saved, current, "")
+    diffs = config_differences(saved, current)
     if diffs:
         lines = "\n".join(f"  {key}: saved {s}, current {c}" for key, s, c in diffs)
         raise ConfigMismatchError(
@@ -349,9 +349,11 @@ def check_compatible(saved: dict[str, Any], current: dict[str, Any], what: str =
         )
 
 
-def _differences(
-    saved: dict[str, Any], current: dict[str, Any], prefix: str
+def config_differences(
+    saved: dict[str, Any], current: dict[str, Any], prefix: str = ""
 ) -> list[tuple[str, str, str]]:
+    """Every ``(key, saved, current)`` where the two differ, as :func:`check_compatible`
+    compares them (nested keys as ``outer.inner``, values as ``repr``)."""
     out: list[tuple[str, str, str]] = []
     for k in [*saved, *(k for k in current if k not in saved)]:
         key = f"{prefix}{k}"
@@ -359,7 +361,7 @@ def _differences(
             s, c = (repr(d[k]) if k in d else "<absent>" for d in (saved, current))
             out.append((key, s, c))
         elif isinstance(saved[k], dict) and isinstance(current[k], dict):
-            out.extend(_differences(saved[k], current[k], f"{key}."))
+            out.extend(config_differences(saved[k], current[k], f"{key}."))
         elif not _same(saved[k], current[k]):
             out.append((key, repr(saved[k]), repr(current[k])))
     return out

@@ -5,11 +5,11 @@ dashboard; Ray 2.60's token authentication on, its default) and stopped when the
 is interrupted (SIGTERM, Ctrl-C); with an address
 (``auto``, ``ray://...`` or ``HOST:PORT``) the same command runs on an existing cluster, whose
 nodes must see the output directory (a shared filesystem). Stages that do not depend on each
-other run side by side (teacher8 with teacher4, finetune_ce with imitate and finetune_il, seeds
-with seeds); at most CPUs / ``cpus_per_trial`` pipelines are in flight, taken in order, so an
-interrupted sweep has finished its first seeds instead of every seed's teachers. Each task asks
-Ray for ``cpus_per_trial`` CPUs and sets its torch threads to what Ray gave it, so the CPUs are
-never oversubscribed. Every stage is the reproduce pipeline's cached stage, so a sweep run again
+other run side by side (finetune_ce with imitate and finetune_il, seeds with seeds); at most
+CPUs / ``cpus_per_trial`` pipelines are in flight, taken in order, so an interrupted sweep has
+finished its first seeds instead of every seed's teachers. Each task asks Ray for
+``cpus_per_trial`` CPUs and sets its torch threads to what Ray gave it, so the CPUs are never
+oversubscribed. Every stage is the reproduce pipeline's cached stage, so a sweep run again
 re-runs nothing that finished; a failed task is retried once and
 then reported with its cell, seed and error while the other seeds finish.
 

@@ -35,6 +35,7 @@ from iamappo.common.artifact import (
     state_bytes,
     write_artifact,
 )
+from iamappo.common.checkpoint import config_differences
 from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor, with_own_identity
@@ -108,8 +109,9 @@ class FinetuneConfig(ConfigBase):
     training starts from the distilled pi_s and AT's pi_s is one more candidate of
     ``select_every``'s selection, scored on the same episodes and kept if it scores better
     than every iterate (then the artifact is AT's actor, its own network: with or without the
-    identity, whatever ``mappo.actor_id`` says). Either way the stage then waits for
-    ``finetune_ce`` (a learner's choice; docs/hierarchy.md)."""
+    identity, whatever ``mappo.actor_id`` says). In a pipeline, ``start`` makes the stage wait
+    for ``finetune_ce``; ``candidate`` lets them run side by side and the stage ``select_il``
+    after both makes the pick (:func:`select_il`; a learner's choice, docs/hierarchy.md)."""
 
     def validate(self) -> None:
         self.need(self.rule in RULES, "rule", f"must be one of {list(RULES)}")
@@ -317,11 +319,15 @@ def select_il(
     device = config.mappo.device
     own, own_artifact = load(own_dir, distill_dir, imitate_dir, rule="il", device=device)
     trained = config.replace(from_at="no")
-    if FinetuneConfig.from_dict(own_artifact.config) != trained:
+    found = FinetuneConfig.from_dict(own_artifact.config)
+    if found != trained:
+        differ = "; ".join(
+            f"{key}: {was} there, {want} here"
+            for key, was, want in config_differences(found.to_dict(), trained.to_dict())
+        )
         raise CheckpointError(
             f"{own_dir} was fine-tuned under another config than this one with "
-            f"from_at='no' ({trained.to_dict()}): pass the IA run fine-tuned so, or fine-tune "
-            "it again"
+            f"from_at='no' ({differ}): pass the IA run fine-tuned so, or fine-tune it again"
         )
     at_actor, at_artifact = load(at_dir, distill_dir, rule="ce", device=device)
     env_config = FMAConfig.from_dict(own_artifact.env or {})
