@@ -80,6 +80,26 @@ def test_networks_take_their_inputs_through_the_transform(inputs: str) -> None:
         GaussianActor(env.team_obs_dim, 2, (8,), init_log_std=0.0, inputs="polar")
 
 
+@pytest.mark.parametrize("inputs", ["raw", "relative"])
+def test_a_prepared_batch_sliced_is_the_networks_on_the_slice_bit_for_bit(inputs: str) -> None:
+    # what MAPPO.update and distillation rely on to prepare the inputs once per pass
+    env = FMAEnv(FMAConfig(), num_envs=6, seed=0)
+    env.reset(0)
+    obs, state = env.observe_team(fixed_rule(8)(env))[0], env.obs.state  # [6, N, obs], [6, s]
+    n = env.config.num_agents
+    torch.manual_seed(0)
+    actor = GaussianActor(env.config.team_obs_dim, 2, (8,), 0.0, inputs, own_id=n)
+    critic = Critic(env.config.state_dim, (8,), heads=n, inputs=inputs)
+    actor.obs_norm.update(actor.features(obs.flatten(0, 1)))
+    critic.state_norm.update(critic.features(state))
+    idx = torch.tensor([4, 1, 1, 3])
+    assert torch.equal(actor.prepare(obs)[idx], actor.prepare(obs[idx]))
+    assert torch.equal(actor.head(actor.prepare(obs)[idx]), actor(obs[idx]))
+    assert torch.equal(critic.prepare(state)[idx], critic.prepare(state[idx]))
+    assert torch.equal(critic.head(critic.prepare(state)[idx]), critic(state[idx]))
+    assert actor.prepare(obs).shape == (6, n, env.config.team_obs_dim + n)
+
+
 def test_the_critic_passes_its_extra_floats_through_the_relative_transform() -> None:
     env = FMAConfig()
     n = env.num_agents

@@ -158,7 +158,10 @@ class GaussianActor(nn.Module):
         """What ``obs_norm`` sees: ``obs`` itself, or :func:`relative_obs` of it."""
         return relative_obs(obs, self.id_dim) if self.inputs == "relative" else obs
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def prepare(self, obs: torch.Tensor) -> torch.Tensor:
+        """What the first layer reads: the normalised :meth:`features` of ``obs``, then the
+        agents' one-hot (``own_id``). It has no weights, so a trainer computes it once for
+        the minibatches of one iteration (``obs_norm`` is frozen within one)."""
         x = self.obs_norm.normalize(self.features(obs))
         if self.own_id:
             if obs.dim() < 2 or obs.shape[-2] != self.own_id:
@@ -168,7 +171,14 @@ class GaussianActor(nn.Module):
                 )
             eye = torch.eye(self.own_id, dtype=x.dtype, device=x.device)
             x = torch.cat([x, eye.expand(*x.shape[:-1], self.own_id)], dim=-1)
+        return x
+
+    def head(self, x: torch.Tensor) -> torch.Tensor:
+        """The mean action of a :meth:`prepare`-d input."""
         return self.mean(x)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.head(self.prepare(obs))
 
     def sample(
         self, obs: torch.Tensor, generator: torch.Generator
@@ -283,9 +293,18 @@ class Critic(nn.Module):
         """What ``state_norm`` sees: ``state`` itself, or :func:`centred_state` of it."""
         return centred_state(state, self.extra_dim) if self.inputs == "relative" else state
 
-    def forward(self, state: torch.Tensor) -> torch.Tensor:
-        value = self.value(self.state_norm.normalize(self.features(state)))
+    def prepare(self, state: torch.Tensor) -> torch.Tensor:
+        """What the first layer reads: the normalised :meth:`features` of ``state`` (no
+        weights: see :meth:`GaussianActor.prepare`)."""
+        return self.state_norm.normalize(self.features(state))
+
+    def head(self, x: torch.Tensor) -> torch.Tensor:
+        """The value of a :meth:`prepare`-d input."""
+        value = self.value(x)
         return value.squeeze(-1) if self.heads == 1 else value
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.head(self.prepare(state))
 
 
 def check_inputs(inputs: str) -> None:

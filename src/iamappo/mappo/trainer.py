@@ -278,6 +278,10 @@ class MAPPO:
                 raise TrainingError("init_kl_coef > 0 needs pi_init: call hold_init first")
             with torch.no_grad():
                 init_mean = self.init_actor(obs)
+        # the networks' inputs have no weights and their statistics are frozen until the end
+        # of the update: computed once here, not once per minibatch and epoch
+        with torch.no_grad():
+            obs_in, state_in = self.actor.prepare(obs), self.critic.prepare(state)
         names = ("pg", "v", "kl", "clip") + (() if init_mean is None else ("kl_init",))
         stats: dict[str, list[float]] = {k: [] for k in names}
         for _ in range(c.update_epochs):
@@ -285,11 +289,11 @@ class MAPPO:
             for start in range(0, flat, size):
                 idx = order[start : start + size]
                 self._minibatch(
-                    obs[idx],
+                    obs_in[idx],
                     action[idx],
                     logp_old[idx],
                     adv[idx],
-                    state[idx],
+                    state_in[idx],
                     v_old[idx],
                     target[idx],
                     stats,
@@ -317,11 +321,11 @@ class MAPPO:
 
     def _minibatch(
         self,
-        obs: torch.Tensor,
+        obs_in: torch.Tensor,
         action: torch.Tensor,
         logp_old: torch.Tensor,
         adv: torch.Tensor,
-        state: torch.Tensor,
+        state_in: torch.Tensor,
         v_old: torch.Tensor,
         target: torch.Tensor,
         stats: dict[str, list[float]],
@@ -338,7 +342,7 @@ class MAPPO:
             own = adv.expand_as(acts)[acts]
             if own.numel() > 1:  # else nothing of the learner's to normalise by, or to learn
                 adv = (adv - own.mean()) / (own.std() + 1e-8)
-        mean = self.actor(obs)
+        mean = self.actor.head(obs_in)  # obs_in, state_in: the networks' prepared inputs
         logp = self.actor.log_prob(mean, action)  # [M, N]
         logratio = logp - logp_old
         ratio = logratio.exp()
@@ -352,7 +356,7 @@ class MAPPO:
             )
             actor_loss = actor_loss + c.init_kl_coef * kl_init
         # value: PPO2-style clipped loss in normalised units
-        v = self.critic(state).reshape(v_old.shape)
+        v = self.critic.head(state_in).reshape(v_old.shape)
         value_loss = clipped_value_loss(v, v_old, target, c.value_clip).mean()
         if not (torch.isfinite(actor_loss) and torch.isfinite(value_loss)):
             raise TrainingError(

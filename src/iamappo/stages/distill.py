@@ -577,10 +577,12 @@ def _epoch(
     """One pass over the pairs in random minibatches; the mean loss of the pass."""
     n = obs.shape[0]
     order = torch.randperm(n, generator=order_rng).to(obs.device)
+    with torch.no_grad():  # obs_norm is frozen within a pass: the input is computed once
+        inputs = student.prepare(obs)
     total = 0.0
     for start in range(0, n, batch_size):
         idx = order[start : start + batch_size]
-        loss = distillation_loss(student(obs[idx]), target[idx])
+        loss = distillation_loss(student.head(inputs[idx]), target[idx])
         if not torch.isfinite(loss):
             raise TrainingError(f"non-finite distillation loss {loss.item()}: lower lr")
         optimizer.zero_grad(set_to_none=True)
