@@ -272,14 +272,20 @@ def test_ia_fine_tuning_can_start_from_at_and_records_it(tmp_path: Path) -> None
         FinetuneConfig(rule="il", from_at="candidate")
 
 
+def _student_pi_f_and_at(tmp_path: Path) -> tuple[Path, Path, Path, torch.Tensor]:
+    """A student, its pi_f, AT's fine-tuning of it and that actor's first-layer weight (what
+    tells AT's actor from IA's in a fake score)."""
+    student = make_student(tmp_path / "student")
+    pi_f_dir = make_pi_f(tmp_path / "imitate", student)
+    at = finetune.train(config("ce"), student, tmp_path / "at", progress=False)
+    return student, pi_f_dir, at, finetune.load(at, student, rule="ce")[0].mean.net[0].weight
+
+
 @pytest.mark.parametrize("at_score, kept", [(10.0, True), (3.0, False), (-10.0, False)])
 def test_at_as_a_candidate_is_kept_only_if_it_scores_best(
     at_score: float, kept: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    student = make_student(tmp_path / "student")
-    pi_f_dir = make_pi_f(tmp_path / "imitate", student)
-    at = finetune.train(config("ce"), student, tmp_path / "at", progress=False)
-    at_weight = finetune.load(at, student, rule="ce")[0].mean.net[0].weight
+    student, pi_f_dir, at, at_weight = _student_pi_f_and_at(tmp_path)
 
     def scores(*args: object, **kw: object):  # AT's actor scores at_score; the others 0, 1, ...
         calls = iter(range(100))
@@ -316,6 +322,80 @@ def test_at_as_a_candidate_is_kept_only_if_it_scores_best(
     with pytest.raises(CheckpointError, match=r"from_at='no' \(select_episodes: 2 there, 3 here"):
         finetune.select_il(other, student, pi_f_dir, alone, at, tmp_path / "other")
     assert not (tmp_path / "no").exists() and not (tmp_path / "other").exists()
+
+
+@pytest.mark.parametrize("at_rescored, kept", [(6.0, True), (4.0, False)])
+def test_rescoring_keeps_the_best_candidate_on_its_own_episodes_and_judges_at_by_them(
+    at_rescored: float, kept: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    student, pi_f_dir, at, at_weight = _student_pi_f_and_at(tmp_path)
+    seen: list[torch.Tensor] = []  # IA's actors in the order select_every scored them
+
+    def is_at(actor: GaussianActor) -> bool:
+        return torch.equal(actor.mean.net[0].weight, at_weight)
+
+    def scores(env_config, rule, episodes, seed, device="cpu"):
+        if episodes == 2:  # select_every's: IA's start and iterates score 0, 1, 2, 3; AT 10
+
+            def select(actor: GaussianActor) -> float:
+                if is_at(actor):
+                    return 10.0
+                seen.append(actor.mean.net[0].weight.detach().clone())
+                return float(len(seen) - 1)
+
+            return select
+        assert (episodes, seed) == (5, finetune.RESCORE_SEED + TINY.seed)
+        again = {2: 5.0, 3: 1.0}  # the second score prefers iterate 2 to iterate 3
+
+        def rescore(actor: GaussianActor) -> float:
+            if is_at(actor):
+                return at_rescored
+            w = actor.mean.net[0].weight
+            return again[next(i for i, x in enumerate(seen) if torch.equal(x, w))]
+
+        return rescore
+
+    monkeypatch.setattr(finetune, "selection_score", scores)
+    kw = {"select_every": 1, "select_episodes": 2, "rescore_top": 2, "rescore_episodes": 5}
+    own = config("il", **kw)
+    alone = finetune.train(own, student, tmp_path / "alone", pi_f_dir, progress=False)
+    chosen = config("il", from_at="candidate", **kw)
+    seen.clear()  # the same training again: its iterates score as before
+    out = finetune.train(chosen, student, tmp_path / "ia", pi_f_dir, False, False, at)
+    record = read_artifact(out)
+    candidates = [
+        {"step": 3, "score": 3.0, "rescored": 1.0},
+        {"step": 2, "score": 2.0, "rescored": 5.0},
+    ]
+    want = {"step": 2, "score": 2.0, "rescored": 5.0, "candidates": candidates}
+    assert read_artifact(alone).info["selected"] == want
+    assert record.info["selected"] == want
+    # AT scores best on the selection's episodes, but is judged on the rescoring's
+    assert record.info["at"] == {"score": 10.0, "rescored": at_rescored, "kept": kept}
+    expected = at if kept else alone
+    assert record.files[WEIGHTS] == read_artifact(expected).files[WEIGHTS]
+    picked = read_artifact(
+        finetune.select_il(chosen, student, pi_f_dir, alone, at, tmp_path / "picked")
+    )
+    assert (picked.files, picked.info) == (record.files, record.info)
+    unscored = finetune.train(
+        config("il", select_every=1, select_episodes=2),
+        student,
+        tmp_path / "plain",
+        pi_f_dir,
+        progress=False,
+    )
+    with pytest.raises(CheckpointError, match=r"rescore_top: 0 there, 2 here"):
+        finetune.select_il(chosen, student, pi_f_dir, unscored, at, tmp_path / "other")
+
+
+def test_rescoring_refuses_bad_configs() -> None:
+    with pytest.raises(ConfigError, match=r"FinetuneConfig\.rescore_top.*select_every > 0"):
+        FinetuneConfig(rescore_top=2)
+    with pytest.raises(ConfigError, match=r"FinetuneConfig\.rescore_top.*>= 0"):
+        FinetuneConfig(select_every=1, rescore_top=-1)
+    with pytest.raises(ConfigError, match=r"FinetuneConfig\.rescore_episodes"):
+        FinetuneConfig(select_every=1, rescore_top=1, rescore_episodes=0)
 
 
 def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:

@@ -484,19 +484,24 @@ def test_selection_returns_the_best_scored_actor_and_leaves_the_training_as_it_w
         assert all(torch.equal(v, critic[k]) for k, v in plain.critic.state_dict().items())
 
 
-def test_selection_survives_a_crash_and_a_resume(tmp_path: Path) -> None:
-    select, seen = _scored([-6.0, -1.0, -5.0, -4.0, -2.0])
-    whole = run(tmp_path / "whole", select=select, select_every=1)
-    scores = iter([-6.0, -1.0, -5.0])
+def _crash_after(scores: list[float]):
+    """A select function that returns ``scores`` in turn, then raises (a killed run)."""
+    given = iter(scores)
 
-    def crash_on_the_fourth(actor) -> float:
-        value = next(scores, None)
+    def select(actor) -> float:
+        value = next(given, None)
         if value is None:
             raise RuntimeError("killed")
         return value
 
+    return select
+
+
+def test_selection_survives_a_crash_and_a_resume(tmp_path: Path) -> None:
+    select, seen = _scored([-6.0, -1.0, -5.0, -4.0, -2.0])
+    whole = run(tmp_path / "whole", select=select, select_every=1)
     with pytest.raises(RuntimeError, match="killed"):  # in iteration 3, after checkpoint 2
-        run(tmp_path / "resumed", select=crash_on_the_fourth, select_every=1)
+        run(tmp_path / "resumed", select=_crash_after([-6.0, -1.0, -5.0]), select_every=1)
     rest = iter([-4.0, -2.0])  # a resumed run does not score its start again
     resumed = run(
         tmp_path / "resumed", select=lambda actor: next(rest), select_every=1, resume=True
@@ -504,6 +509,85 @@ def test_selection_survives_a_crash_and_a_resume(tmp_path: Path) -> None:
     assert whole.selected == resumed.selected == {"step": 1, "score": -1.0}
     for key, value in whole.actor.state_dict().items():  # iteration 1's, in both
         assert torch.equal(value, seen[1][key]) and torch.equal(
+            resumed.actor.state_dict()[key], value
+        )
+
+
+def _rescored(seen: list[dict[str, torch.Tensor]], by_call: list[float]):
+    """A rescore function that gives the actor the select function scored ``i``-th (in
+    ``seen``) the score ``by_call[i]``, and records which it was asked for."""
+    asked: list[int] = []
+
+    def rescore(actor) -> float:
+        weights = actor.state_dict()
+        i = next(i for i, w in enumerate(seen) if all(torch.equal(weights[k], w[k]) for k in w))
+        asked.append(i)
+        return by_call[i]
+
+    return rescore, asked
+
+
+def test_rescoring_keeps_the_best_of_the_top_scored_by_the_second_score(tmp_path: Path) -> None:
+    # 4 iterations scored after each: start -5, then -1, -4, -2, -3; the top 3 are iterates
+    # 1, 3 and 4 (in that order), and the second score prefers iterate 4
+    select, seen = _scored([-5.0, -1.0, -4.0, -2.0, -3.0])
+    rescore, asked = _rescored(seen, [0.0, -9.0, 0.0, -8.0, -7.0])
+    learner = run(tmp_path / "top", select=select, select_every=1, rescore=rescore, rescore_top=3)
+    assert asked == [1, 3, 4]  # only the top 3, the best-scored first; the start never
+    assert learner.selected == {
+        "step": 4,
+        "score": -3.0,
+        "rescored": -7.0,
+        "candidates": [
+            {"step": 1, "score": -1.0, "rescored": -9.0},
+            {"step": 3, "score": -2.0, "rescored": -8.0},
+            {"step": 4, "score": -3.0, "rescored": -7.0},
+        ],
+    }
+    assert all(torch.equal(v, seen[4][k]) for k, v in learner.actor.state_dict().items())
+    # a tie of the second score keeps the better-scored first; rescore_top=1 is the selection
+    select, seen = _scored([-5.0, -1.0, -4.0, -2.0, -3.0])
+    rescore, _ = _rescored(seen, [0.0, -7.0, 0.0, -7.0, -7.0])
+    tie = run(tmp_path / "tie", select=select, select_every=1, rescore=rescore, rescore_top=3)
+    assert (tie.selected["step"], tie.selected["rescored"]) == (1, -7.0)
+    select, seen = _scored([-5.0, -1.0, -4.0, -2.0, -3.0])
+    rescore, asked = _rescored(seen, [0.0, -9.0, 0.0, -8.0, -7.0])
+    one = run(tmp_path / "one", select=select, select_every=1, rescore=rescore, rescore_top=1)
+    assert asked == [1] and one.selected["step"] == 1
+    with pytest.raises(ValueError, match="rescore_top=2"):
+        run(tmp_path / "a", select=select, select_every=1, rescore_top=2)
+    with pytest.raises(ValueError, match="rescore_top=0"):
+        run(tmp_path / "b", select=select, select_every=1, rescore=rescore)
+    with pytest.raises(ValueError, match="rescore_top=1"):
+        run(tmp_path / "c", rescore=rescore, rescore_top=1)
+
+
+def test_rescoring_candidates_survive_a_crash_and_a_resume(tmp_path: Path) -> None:
+    scores = [-6.0, -1.0, -5.0, -4.0, -2.0]
+    select, seen = _scored(scores)
+    rescore, _ = _rescored(seen, [0.0, -9.0, 0.0, 0.0, -3.0])
+    whole = run(tmp_path / "whole", select=select, select_every=1, rescore=rescore, rescore_top=2)
+    assert (whole.selected["step"], whole.selected["rescored"]) == (4, -3.0)
+    with pytest.raises(RuntimeError, match="killed"):  # in iteration 3, after checkpoint 2
+        run(
+            tmp_path / "resumed",
+            select=_crash_after(scores[:3]),
+            select_every=1,
+            rescore=rescore,
+            rescore_top=2,
+        )
+    rest = iter(scores[3:])  # iteration 1, kept from before the crash, is still a candidate
+    resumed = run(
+        tmp_path / "resumed",
+        select=lambda actor: next(rest),
+        select_every=1,
+        rescore=rescore,
+        rescore_top=2,
+        resume=True,
+    )
+    assert resumed.selected == whole.selected
+    for key, value in whole.actor.state_dict().items():
+        assert torch.equal(value, seen[4][key]) and torch.equal(
             resumed.actor.state_dict()[key], value
         )
 

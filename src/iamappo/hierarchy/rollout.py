@@ -185,6 +185,11 @@ SELECT_SEED = 777_000
 finetune stages) use seed ``SELECT_SEED + mappo.seed``: neither a training env's seed nor an
 evaluation's (``12345 + seed``)."""
 
+RESCORE_SEED = SELECT_SEED + 500_000
+"""The finetune stage's second look at its best candidates (``rescore_top``) uses seed
+``RESCORE_SEED + mappo.seed``: other episodes than the selection's, a training's or an
+evaluation's."""
+
 
 def selection_score(
     env_config: FMAConfig,

@@ -513,6 +513,8 @@ def train(
     select: Callable[[GaussianActor], float] | None = None,
     select_every: int = 0,
     select_restart: bool = False,
+    rescore: Callable[[GaussianActor], float] | None = None,
+    rescore_top: int = 0,
 ) -> MAPPO:
     """Train to ``config.total_env_steps``; return the learner (the caller saves the actor).
 
@@ -538,11 +540,23 @@ def train(
         select_restart: after a score below the best so far, go on training from the best
             actor (its weights and input statistics; the critic and both optimisers' states
             go on as they are); the training then depends on the scores.
+        rescore: with ``rescore_top`` > 0, a second score of the actor (higher is better,
+            on other and usually more episodes than ``select``'s), taken once after the last
+            iteration of each of the ``rescore_top`` best-scored actors of ``select`` (ties:
+            the earlier one first); the learner then holds the best of them by this score,
+            ``learner.selected`` adds its ``"rescored"`` score and every candidate's
+            (``"candidates"``: step, score, rescored, the best by ``select`` first). A
+            resumed run keeps its candidates.
     """
     if select_every < 0 or (select_every > 0) != (select is not None):
         raise ValueError(f"select_every={select_every}: > 0 with a select function, else 0")
     if select_restart and select is None:
         raise ValueError("select_restart needs the scores of a select function")
+    if rescore_top < 0 or (rescore_top > 0) != (rescore is not None) or (rescore and not select):
+        raise ValueError(
+            f"rescore_top={rescore_top}: > 0 with a rescore function and a select function, "
+            "else 0 without a rescore function"
+        )
     if config.init_kl_coef > 0 and init_actor is None:
         raise ConfigError(
             f"init_kl_coef={config.init_kl_coef:g} needs train(init_actor=...), the pi_init "
@@ -609,8 +623,11 @@ def train(
         }
 
     best: dict[str, Any] = {}
+    top: list[dict[str, Any]] = []  # rescore_top's candidates, the best-scored first
     if select is not None:
         best = run.restored["select"] if run.restored is not None else scored(0)
+    if rescore is not None:
+        top = run.restored["select_top"] if run.restored is not None else [best]
 
     def state() -> dict[str, Any]:
         tree = {
@@ -619,6 +636,7 @@ def train(
             "env_rng": env.generator.get_state(),
             "partial": partial.clone(),
         }
+        tree |= {"select_top": top} if rescore is not None else {}
         return tree | ({"select": best} if select is not None else {})
 
     with run:
@@ -638,6 +656,8 @@ def train(
             if select is not None and ((run.step + 1) % select_every == 0 or run.step + 1 == total):
                 now = scored(run.step + 1)
                 metrics["select/R"] = float(now["score"])
+                if rescore is not None:  # a stable sort: a tie ranks after the earlier
+                    top = sorted([*top, now], key=lambda c: -float(c["score"]))[:rescore_top]
                 if now["score"] > best["score"]:
                     best = now
                 elif select_restart and now["score"] < best["score"]:
@@ -647,4 +667,15 @@ def train(
     if select is not None:
         learner.actor.load_state_dict(best["actor"])
         learner.selected = {"step": int(best["step"]), "score": float(best["score"])}
+    if rescore is not None:
+        candidates = []
+        for c in top:
+            learner.actor.load_state_dict(c["actor"])
+            step, score = int(c["step"]), float(c["score"])
+            candidates.append(
+                {"step": step, "score": score, "rescored": float(rescore(learner.actor))}
+            )
+        kept = max(range(len(top)), key=lambda i: candidates[i]["rescored"])  # ties: the first
+        learner.actor.load_state_dict(top[kept]["actor"])
+        learner.selected = candidates[kept] | {"candidates": candidates}
     return learner

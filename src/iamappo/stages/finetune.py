@@ -40,7 +40,7 @@ from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor, with_own_identity
 from iamappo.env.config import FMAConfig
-from iamappo.hierarchy.rollout import SELECT_SEED, selection_score
+from iamappo.hierarchy.rollout import RESCORE_SEED, SELECT_SEED, selection_score
 from iamappo.hierarchy.rules import CentralRule, DivisionRule, LearnedRule
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.trainer import RewardFn, Task, attracted_reward, shaped_reward, term_reward
@@ -102,6 +102,15 @@ class FinetuneConfig(ConfigBase):
     best-scored actor (its weights and input statistics; the critic and the optimisers' state
     go on as they are)
     instead of the iterate just scored. False: the scores only pick the artifact."""
+    rescore_top: int = 0
+    """With ``select_every``: after the training, the this-many best-scored actors are scored
+    again on ``rescore_episodes`` other episodes (seeds :data:`RESCORE_SEED` + ``mappo.seed``)
+    and the best of them by this score is kept; with ``from_at="candidate"`` AT's pi_s is
+    compared with it on those episodes too. ``info.selected`` records every candidate's two
+    scores. A score on few episodes ranks policies whose episodes differ by a collision
+    poorly (docs/assumptions.md). 0: the best by ``select_every``'s score alone."""
+    rescore_episodes: int = 1024
+    """Episodes of ``rescore_top``'s score."""
     from_at: str = "no"
     """What IA's fine-tuning takes from AT-MAPPO's pi_s (the ``finetune_ce`` artifact, pi_s
     fine-tuned under the central rule), under rule ``il`` only: ``no``, nothing (the paper);
@@ -123,6 +132,14 @@ class FinetuneConfig(ConfigBase):
             self.select_every > 0 or not self.select_restart,
             "select_restart",
             "needs the scores of select_every > 0 (set select_every, or select_restart=false)",
+        )
+        self.need(self.rescore_top >= 0, "rescore_top", "must be >= 0 (0: no second score)")
+        self.need(self.rescore_episodes >= 1, "rescore_episodes", "must be >= 1")
+        self.need(
+            self.select_every > 0 or not self.rescore_top,
+            "rescore_top",
+            "scores again the best of select_every's scores: set select_every > 0, or "
+            "rescore_top=0",
         )
         self.need(self.from_at in FROM_AT, "from_at", f"must be one of {list(FROM_AT)}")
         self.need(
@@ -217,9 +234,7 @@ def train(
         "env": env_config,
         "upstream": upstream,
     }
-    select = (
-        _selection(config, env_config, distill_dir, imitate_dir) if config.select_every else None
-    )
+    select, rescore = _scores(config, env_config, distill_dir, imitate_dir)
     learner = train_mappo(
         env_config,
         mappo,
@@ -232,14 +247,29 @@ def train(
         select=select,
         select_every=config.select_every,
         select_restart=config.select_restart,
+        rescore=rescore,
+        rescore_top=config.rescore_top,
     )
     kept = learner.actor
     info = None if learner.selected is None else {"selected": learner.selected}
     if config.from_at == "candidate":  # validate and the at_dir check guarantee these
         assert at_actor is not None and select is not None and info is not None
-        kept, info = _at_or_own(kept, info, at_actor, select)
+        kept, info = _at_or_own(kept, info, at_actor, select, rescore)
     _write(out, config, kept, upstream, env_config, info)
     return out
+
+
+def _scores(
+    config: FinetuneConfig,
+    env_config: FMAConfig,
+    distill_dir: str | Path,
+    imitate_dir: str | Path | None,
+) -> tuple[Callable[[GaussianActor], float] | None, Callable[[GaussianActor], float] | None]:
+    """(``select_every``'s score, ``rescore_top``'s), each None where the config has none."""
+    on = (distill_dir, imitate_dir)
+    select = _selection(config, env_config, *on) if config.select_every else None
+    rescore = _selection(config, env_config, *on, again=True) if config.rescore_top else None
+    return select, rescore
 
 
 def _selection(
@@ -247,14 +277,19 @@ def _selection(
     env_config: FMAConfig,
     distill_dir: str | Path,
     imitate_dir: str | Path | None,
+    again: bool = False,
 ) -> Callable[[GaussianActor], float]:
     """The score of ``select_every``'s selection: ``select_episodes`` episodes of seed
     :data:`SELECT_SEED` + ``mappo.seed`` under a frozen rule of its own (a training's is left
-    as it is)."""
+    as it is); with ``again``, ``rescore_top``'s: ``rescore_episodes`` episodes of seed
+    :data:`RESCORE_SEED` + ``mappo.seed``."""
     device = config.mappo.device
     rule = frozen_rule(config.rule, distill_dir, imitate_dir, device)[0]
-    seed = SELECT_SEED + config.mappo.seed
-    return selection_score(env_config, rule, config.select_episodes, seed, device)
+    if again:
+        seed, episodes = RESCORE_SEED + config.mappo.seed, config.rescore_episodes
+    else:
+        seed, episodes = SELECT_SEED + config.mappo.seed, config.select_episodes
+    return selection_score(env_config, rule, episodes, seed, device)
 
 
 def _write(
@@ -284,13 +319,18 @@ def _at_or_own(
     info: dict[str, Any],
     at_actor: GaussianActor,
     select: Callable[[GaussianActor], float],
+    rescore: Callable[[GaussianActor], float] | None = None,
 ) -> tuple[GaussianActor, dict[str, Any]]:
     """(the kept actor, its record's info) of ``from_at="candidate"``: AT's actor scored by
     ``select``, kept if strictly better than IA's pick ``own`` of ``info["selected"]`` (a tie
-    keeps IA's own)."""
-    at_score = float(select(at_actor))
-    better = at_score > info["selected"]["score"]
-    return (at_actor if better else own), info | {"at": {"score": at_score, "kept": better}}
+    keeps IA's own); with ``rescore`` (``rescore_top``), by the rescored scores instead."""
+    at = {"score": float(select(at_actor))}
+    if rescore is None:
+        better = at["score"] > info["selected"]["score"]
+    else:
+        at["rescored"] = float(rescore(at_actor))
+        better = at["rescored"] > info["selected"]["rescored"]
+    return (at_actor if better else own), info | {"at": at | {"kept": better}}
 
 
 def select_il(
@@ -331,8 +371,9 @@ def select_il(
         )
     at_actor, at_artifact = load(at_dir, distill_dir, rule="ce", device=device)
     env_config = FMAConfig.from_dict(own_artifact.env or {})
-    select = _selection(config, env_config, distill_dir, imitate_dir)
-    kept, info = _at_or_own(own, own_artifact.info, at_actor, select)
+    select, rescore = _scores(config, env_config, distill_dir, imitate_dir)
+    assert select is not None  # from_at="candidate" validates select_every > 0
+    kept, info = _at_or_own(own, own_artifact.info, at_actor, select, rescore)
     upstream = own_artifact.upstream | {
         "finetune_ce": at_artifact.identity(),
         "finetune_il": own_artifact.identity(),
