@@ -552,7 +552,8 @@ def train(
         raise ValueError(f"select_every={select_every}: > 0 with a select function, else 0")
     if select_restart and select is None:
         raise ValueError("select_restart needs the scores of a select function")
-    if rescore_top < 0 or (rescore_top > 0) != (rescore is not None) or (rescore and not select):
+    has_rescore = rescore is not None
+    if rescore_top < 0 or (rescore_top > 0) != has_rescore or (has_rescore and select is None):
         raise ValueError(
             f"rescore_top={rescore_top}: > 0 with a rescore function and a select function, "
             "else 0 without a rescore function"
@@ -636,8 +637,8 @@ def train(
             "env_rng": env.generator.get_state(),
             "partial": partial.clone(),
         }
-        tree |= {"select_top": top} if rescore is not None else {}
-        return tree | ({"select": best} if select is not None else {})
+        tree |= {"select": best} if select is not None else {}
+        return tree | ({"select_top": top} if rescore is not None else {})
 
     with run:
         while not run.finished:
