@@ -265,31 +265,24 @@ def _scores(
     distill_dir: str | Path,
     imitate_dir: str | Path | None,
 ) -> tuple[Callable[[GaussianActor], float] | None, Callable[[GaussianActor], float] | None]:
-    """(``select_every``'s score, ``rescore_top``'s), each None where the config has none."""
-    on = (distill_dir, imitate_dir)
-    select = _selection(config, env_config, *on) if config.select_every else None
-    rescore = _selection(config, env_config, *on, again=True) if config.rescore_top else None
-    return select, rescore
-
-
-def _selection(
-    config: FinetuneConfig,
-    env_config: FMAConfig,
-    distill_dir: str | Path,
-    imitate_dir: str | Path | None,
-    again: bool = False,
-) -> Callable[[GaussianActor], float]:
-    """The score of ``select_every``'s selection: ``select_episodes`` episodes of seed
-    :data:`SELECT_SEED` + ``mappo.seed`` under a frozen rule of its own (a training's is left
-    as it is); with ``again``, ``rescore_top``'s: ``rescore_episodes`` episodes of seed
-    :data:`RESCORE_SEED` + ``mappo.seed``."""
-    device = config.mappo.device
+    """(``select_every``'s score, ``rescore_top``'s), each None where the config has none,
+    under one frozen rule of their own (a training's is left as it is): the selection's on
+    ``select_episodes`` episodes of seed :data:`SELECT_SEED` + ``mappo.seed``, the second on
+    ``rescore_episodes`` of :data:`RESCORE_SEED` + ``mappo.seed``."""
+    if not (config.select_every or config.rescore_top):
+        return None, None
+    device, seed = config.mappo.device, config.mappo.seed
     rule = frozen_rule(config.rule, distill_dir, imitate_dir, device)[0]
-    if again:
-        seed, episodes = RESCORE_SEED + config.mappo.seed, config.rescore_episodes
-    else:
-        seed, episodes = SELECT_SEED + config.mappo.seed, config.select_episodes
-    return selection_score(env_config, rule, episodes, seed, device)
+    select = rescore = None
+    if config.select_every:
+        select = selection_score(
+            env_config, rule, config.select_episodes, SELECT_SEED + seed, device
+        )
+    if config.rescore_top:
+        rescore = selection_score(
+            env_config, rule, config.rescore_episodes, RESCORE_SEED + seed, device
+        )
+    return select, rescore
 
 
 def _write(
