@@ -398,6 +398,70 @@ def test_rescoring_refuses_bad_configs() -> None:
         FinetuneConfig(select_every=1, rescore_top=1, rescore_episodes=0)
 
 
+def test_pick_keeps_the_best_candidate_on_its_own_episodes_under_its_rule(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    student, pi_f_dir, at, _ = _student_pi_f_and_at(tmp_path)
+    longer = finetune.train(
+        config("ce").replace(mappo=TINY.replace(total_env_steps=80)),
+        student,
+        tmp_path / "at2",
+        progress=False,
+    )
+    ia = finetune.train(config("il"), student, tmp_path / "ia", pi_f_dir, progress=False)
+    runs = {"finetune_il": ia, "finetune_ce": at, "finetune_ce2": longer}
+    first = {name: finetune.load(d)[0].mean.net[0].weight for name, d in runs.items()}
+    scored: dict[str, float] = {}
+    asked: list[tuple[object, int, int]] = []
+
+    def scores(env_config, rule, episodes, seed, device="cpu"):
+        asked.append((type(rule), episodes, seed))
+
+        def score(actor: GaussianActor) -> float:
+            w = actor.mean.net[0].weight
+            return scored[next(n for n, x in first.items() if torch.equal(x, w))]
+
+        return score
+
+    monkeypatch.setattr(finetune, "selection_score", scores)
+    pick = finetune.PickConfig(rule="il", episodes=7, seed=3)
+    for want, values in (("finetune_ce2", (1.0, 2.0, 5.0)), ("finetune_il", (4.0, 4.0, 1.0))):
+        scored.update(zip(runs, values, strict=True))  # a tie keeps the first named
+        out = finetune.pick(pick, student, runs, tmp_path / want, pi_f_dir)
+        record = read_artifact(out)
+        assert record.files[WEIGHTS] == read_artifact(runs[want]).files[WEIGHTS]
+        assert record.info == {"picked": want, "scores": dict(zip(runs, values, strict=True))}
+        assert record.config == pick.to_dict() and record.stage == "finetune"
+        assert record.network == read_artifact(runs[want]).network
+        named = {name: read_artifact(d).identity() for name, d in runs.items()}
+        assert record.upstream == {
+            "distill": read_artifact(student).identity(),
+            "imitate": read_artifact(pi_f_dir).identity(),
+            **named,
+        }
+        # it loads as a fine-tuning of rule il, under the pi_f and from the pi_s it names
+        finetune.load(out, student, pi_f_dir, rule="il")
+    assert asked == [(LearnedRule, 7, finetune.RESCORE_SEED + 3)] * 2
+    # under the central rule: AT's runs only, no pi_f
+    scored.update({"finetune_ce": 2.0, "finetune_ce2": 1.0})
+    at_runs = {"finetune_ce": at, "finetune_ce2": longer}
+    ce_pick = finetune.PickConfig(rule="ce", episodes=7, seed=3)
+    record = read_artifact(finetune.pick(ce_pick, student, at_runs, tmp_path / "ce"))
+    assert record.info["picked"] == "finetune_ce" and "imitate" not in record.upstream
+    assert asked[-1] == (CentralRule, 7, finetune.RESCORE_SEED + 3)
+    with pytest.raises(ConfigError, match="at least one candidate"):
+        finetune.pick(ce_pick, student, {}, tmp_path / "none")
+    with pytest.raises(ConfigError, match="imitate_dir"):
+        finetune.pick(pick, student, at_runs, tmp_path / "no_pi_f")
+    other = make_student(tmp_path / "other_student", seed=1)
+    with pytest.raises(CheckpointError, match="distill run"):
+        finetune.pick(ce_pick, other, at_runs, tmp_path / "other")
+    for bad, field in (({"rule": "lf"}, "rule"), ({"episodes": 0}, "episodes")):
+        with pytest.raises(ConfigError, match=rf"PickConfig\.{field}"):
+            finetune.PickConfig(**bad)
+    assert not any((tmp_path / d).exists() for d in ("none", "no_pi_f", "other"))
+
+
 def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:
     student = make_student(tmp_path / "student")
     pi_f_dir = make_pi_f(tmp_path / "imitate", student)

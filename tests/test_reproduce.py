@@ -293,6 +293,99 @@ def test_a_stage_nothing_can_run_beside_takes_every_cpu() -> None:
     assert stage_threads("imitate", 1, 2) == 1
 
 
+def test_a_second_at_fine_tuning_runs_beside_the_others_and_both_picks_read_it(
+    smoke_run: Path, tmp_path: Path
+) -> None:
+    root = copy(smoke_run, tmp_path)
+    two = SMOKE.override(
+        {
+            "finetune_il.from_at": "candidate",
+            "finetune_ce2.mappo.total_env_steps": 1600,
+            "pick_episodes": 4,
+        }
+    )
+    # the second AT run is the first's config with the override, seeded as every stage
+    assert two.finetune_ce2 == SMOKE.finetune_ce.replace(mappo={"total_env_steps": 1600})
+    assert two.with_seed(3).finetune_ce2.mappo.seed == 3
+    at_runs = ("finetune_ce", "finetune_ce2")
+    assert two.graph["finetune_ce2"] == ("distill",)
+    assert two.graph["select_ce"] == ("distill", *at_runs)
+    assert two.graph["select_il"] == ("distill", "imitate", *at_runs, "finetune_il")
+    assert two.graph["evaluate"] == ("distill", "imitate", "select_ce", "select_il")
+    assert two.stages == (*STAGES[:5], "finetune_ce2", "select_ce", "finetune_il", "select_il",
+                          *STAGES[6:])  # fmt: skip
+    # on two slots (smoke's seconds; finetune_ce2 twice finetune_ce's budget, so 4 s; the
+    # picks 1 s, one thread each, 1.2x): teachers and distill 6 s; imitate 6-7.2 beside
+    # finetune_ce 6-8.4; finetune_ce2 7.2-12; finetune_il 8.4-10.8; both picks 12-13.2;
+    # evaluate 2 and report 8, alone
+    assert two.eta_minutes(jobs=2) == pytest.approx(23.2 / 60)
+    assert two.eta_minutes(jobs=1) == pytest.approx((SMOKE.eta_minutes() * 60 + 4 + 1 + 1) / 60)
+    pipeline = Pipeline(root, two, progress=False)  # side by side: test_sweep's schedule
+    pipeline.run()
+    assert pipeline.ran == ["finetune_ce2", "select_ce", "select_il", "evaluate", "report"]
+    at, ia = read_artifact(root / "select_ce"), read_artifact(root / "select_il")
+    assert set(at.info["scores"]) == set(at_runs)
+    assert set(ia.info["scores"]) == {"finetune_il", *at_runs}
+    for picked in (at, ia):
+        kept = read_artifact(root / picked.info["picked"])
+        assert picked.files[WEIGHTS] == kept.files[WEIGHTS]
+        assert picked.config["episodes"] == 4
+    assert (at.config["rule"], ia.config["rule"]) == ("ce", "il")
+    held = Artifacts.in_run(root)
+    assert (held.finetune_ce, held.finetune_il) == (root / "select_ce", root / "select_il")
+    evaluated = read_artifact(root / "evaluate").upstream
+    assert (evaluated["finetune_ce"], evaluated["finetune_il"]) == (at.identity(), ia.identity())
+    cell = aggregate_cell(Cell("two", {}, {0: root, 1: root}), reps=10)  # it counts
+    assert cell["seeds"] == [0, 1] and cell["missing_seeds"] == []
+    shipped = export_policies(root, tmp_path / "shipped")  # both picks ship as AT and IA
+    assert Artifacts.in_run(shipped).finetune_ce == shipped / "select_ce"
+    again = Pipeline(root, two, progress=False)
+    again.run()
+    assert again.ran == []
+    # other pick episodes re-run both picks, no fine-tuning; the evaluation only if a pick's
+    # actor changed (a stage reads its upstream's files)
+    pipeline = Pipeline(root, two.override({"pick_episodes": 5}), progress=False)
+    pipeline.run()
+    moved = [read_artifact(root / p).identity() for p in ("select_ce", "select_il")]
+    downstream = [] if moved == [at.identity(), ia.identity()] else ["evaluate", "report"]
+    assert pipeline.ran == ["select_ce", "select_il", *downstream]
+    # without the second run: select_il picks between IA's run and AT's on the same episodes
+    one = two.override({"finetune_ce2": None})
+    assert one.graph["select_il"] == ("distill", "imitate", "finetune_ce", "finetune_il")
+    pipeline = Pipeline(root, one, progress=False)
+    pipeline.run()
+    assert pipeline.ran == ["select_il", "evaluate", "report"]
+    assert not (root / "select_ce").exists() or not (root / "select_ce" / RECORD).exists()
+    assert Artifacts.in_run(root).finetune_ce == root / "finetune_ce"
+    assert set(read_artifact(root / "select_il").info["scores"]) == {"finetune_il", "finetune_ce"}
+    export_policies(root, shipped)
+    assert Artifacts.in_run(shipped).finetune_ce == shipped / "finetune_ce"
+
+
+def test_a_second_at_fine_tuning_and_the_picks_refuse_what_cannot_run() -> None:
+    with pytest.raises(ConfigError, match="finetune_ce2 needs pick_episodes > 0"):
+        SMOKE.override({"finetune_ce2.mappo.total_env_steps": 1600})
+    with pytest.raises(ConfigError, match="pick_episodes=4: only stages select_ce and select_il"):
+        SMOKE.override({"pick_episodes": 4})
+    with pytest.raises(ConfigError, match="from_at=start starts IA from AT's pi_s"):
+        SMOKE.override(
+            {
+                "finetune_il.from_at": "start",
+                "finetune_ce2.mappo.total_env_steps": 1600,
+                "pick_episodes": 4,
+            }
+        )
+    with pytest.raises(ConfigError, match=r"finetune_ce2\.rule='il'"):
+        SMOKE.override({"finetune_ce2.rule": "il", "pick_episodes": 4})
+    with pytest.raises(ConfigError, match="pick_episodes=-1"):
+        dataclasses.replace(SMOKE, pick_episodes=-1)
+    # a bare key reaches the second AT run too
+    two = SMOKE.override({"finetune_ce2.mappo.total_env_steps": 1600, "pick_episodes": 4})
+    assert two.override({"mappo.actor_lr": 1e-4}).finetune_ce2.mappo.actor_lr == 1e-4
+    with pytest.raises(ConfigError, match="finetune_ce2"):
+        two.override({"nonsense": 1})
+
+
 def test_only_the_paper_preset_opens_points_and_lets_ia_keep_ats_pi_s() -> None:
     # measured over five seeds (docs/assumptions.md, "opening a point in fine-tuning", "IA's
     # fine-tuning and AT's pi_s", "replay memory B"): adopted together for the paper preset,
@@ -303,6 +396,10 @@ def test_only_the_paper_preset_opens_points_and_lets_ia_keep_ats_pi_s() -> None:
     assert paper.finetune_il.replace(rule="ce", from_at="no") == paper.finetune_ce
     assert paper.finetune_il.from_at == "candidate" and paper.distill.collect == "central"
     assert "select_il" in paper.stages and "select_il" not in quick.stages
+    # IA's pick on 1,024 episodes; one AT fine-tuning (a second does not fit the paper's 30
+    # minutes: docs/assumptions.md, "every pick on 1,024 episodes"); neither at the quick budget
+    assert (paper.finetune_ce2, paper.pick_episodes) == (None, 1024)
+    assert (quick.finetune_ce2, quick.pick_episodes) == (None, 0)
     for config in (quick.finetune_ce, quick.finetune_il):
         assert (config.reward, config.mappo.actor_id, config.from_at) == ("R+R_at", False, "no")
     assert quick.distill.collect == "fixed"

@@ -10,7 +10,7 @@ from iamappo.common.artifact import read_artifact
 from iamappo.common.errors import CheckpointError
 from iamappo.evaluation.evaluate import evaluate_methods, read_metrics
 from iamappo.evaluation.shipped import policies_dir, pretrained_artifacts
-from iamappo.stages.finetune import SELECT_IL
+from iamappo.stages.finetune import SELECT_CE, SELECT_IL
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -34,8 +34,11 @@ def test_every_method_runs_on_the_shipped_policies() -> None:
 def test_the_shipped_metrics_are_those_of_the_shipped_policies() -> None:
     doc = read_metrics(policies_dir() / "evaluate")
     held = pretrained_artifacts().given()
-    # IA's pi_s is select_il's: the paper preset's IA keeps AT's pi_s where it scores better
+    # IA's pi_s is select_il's: the paper preset's IA keeps AT's pi_s where it scores better;
+    # AT's is finetune_ce's (the preset has one AT fine-tuning, so no select_ce)
+    assert held["finetune_ce"] == policies_dir() / "finetune_ce"
     assert held["finetune_il"] == policies_dir() / SELECT_IL
+    assert not (policies_dir() / SELECT_CE).exists()
     for field, where in held.items():
         assert doc["artifacts"][field] == read_artifact(where).identity(), field
     assert read_artifact(policies_dir() / "evaluate").upstream == doc["artifacts"]

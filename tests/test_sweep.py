@@ -137,6 +137,24 @@ def test_ia_keeping_ats_pi_s_is_a_stage_after_both_fine_tunings(tmp_path: Path) 
         assert (seed, "finetune_il") not in fake.deps[seed, "evaluate"]
 
 
+def test_a_second_at_fine_tuning_is_a_task_beside_the_first_and_its_pick_after_both(
+    tmp_path: Path,
+) -> None:
+    fake = OrderedRay()
+    cells = grid_cells(())
+    two = {"finetune_ce2.mappo.total_env_steps": 1600, "pick_episodes": 4}
+    plans = {cells[0].name: preset("smoke").override(two)}
+    ran, failures = _schedule(fake, tmp_path, plans, cells, [0], 1, False, "cpu", 1)
+    submitted = [stage for kind, seed, stage in fake.log if kind == "submit"]
+    assert failures == [] and len(ran) == len(submitted)
+    assert submitted == [*STAGES[:5], "finetune_ce2", "select_ce", *STAGES[5:]]
+    at_runs = {(0, "finetune_ce"), (0, "finetune_ce2")}
+    assert not at_runs & fake.deps[0, "finetune_ce2"]
+    assert at_runs <= fake.deps[0, "select_ce"]
+    assert (0, "select_ce") in fake.deps[0, "evaluate"]
+    assert (0, "finetune_ce") not in fake.deps[0, "evaluate"]
+
+
 class OneSeedRay(OrderedRay):
     """:class:`OrderedRay` with the calls :func:`sweep` makes around the scheduler."""
 

@@ -870,9 +870,11 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
         type=_at_least(1),
         default=1,
         help="stages run side by side, each in its own process with CPUs/JOBS torch threads "
-        "(finetune_ce with imitate and finetune_il; the teachers, one after the other, "
-        "distill, select_il, evaluate and report, which nothing can run beside, with every "
-        "CPU); 2 on a 2-core machine takes about 83 %% of the time of 1 at the paper preset",
+        "(finetune_ce and finetune_ce2 with imitate and finetune_il, select_ce with "
+        "finetune_il and select_il; the teachers, one after the other, distill, evaluate and "
+        "report, which nothing can run beside, with every CPU, as select_il without "
+        "select_ce); 2 on a 2-core machine takes about 83 %% of the time of 1 at the paper "
+        "preset",
     )
     _task_arg(p)
     _device(p, what="every stage trains and evaluates on")

@@ -228,8 +228,8 @@ def _trim_mean(x: np.ndarray, axis: int | None) -> np.ndarray:
 def _current_metrics(run: Path) -> dict[str, Any]:
     """The evaluation of a run, if it evaluated the artifacts the run holds now (an evaluation
     whose upstream stage was since replaced or broken is refused: CheckpointError). Its record
-    names each artifact by the field it filled (IA's pi_s: ``select_il``'s where the run has
-    it; :meth:`Artifacts.in_run`)."""
+    names each artifact by the field it filled (AT's and IA's pi_s: ``select_ce``'s and
+    ``select_il``'s where the run has them; :meth:`Artifacts.in_run`)."""
     record = read_artifact(run / "evaluate")
     held = Artifacts.in_run(run).given()
     for name, identity in record.upstream.items():

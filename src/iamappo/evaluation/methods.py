@@ -32,7 +32,7 @@ from iamappo.common.errors import ConfigError
 from iamappo.hierarchy.rollout import Policy, actor_policy, heuristic_policy
 from iamappo.hierarchy.rules import DivisionRule, LearnedRule, make_rule
 from iamappo.stages import distill, finetune, imitate
-from iamappo.stages.finetune import SELECT_IL
+from iamappo.stages.finetune import SELECT_CE, SELECT_IL
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +72,8 @@ class Artifacts:
     distill: Path
     imitate: Path | None = None
     finetune_ce: Path | None = None
+    """AT's pi_s: pi_s fine-tuned under the central rule (a ``finetune`` artifact of rule
+    ``ce``)."""
     finetune_il: Path | None = None
     """IA's pi_s: pi_s fine-tuned under pi_f (a ``finetune`` artifact of rule ``il``)."""
 
@@ -79,15 +81,17 @@ class Artifacts:
     def in_run(cls, root: str | Path) -> Artifacts:
         """The artifacts of a directory laid out as a reproduce run (one dir per stage); IA's
         pi_s is stage ``select_il``'s where the run has that stage's record (IA's fine-tuning
-        with AT's pi_s as a candidate), else ``finetune_il``'s.
+        with AT's pi_s as a candidate), else ``finetune_il``'s; AT's is stage ``select_ce``'s
+        where the run has that stage's record (two AT fine-tunings), else ``finetune_ce``'s.
 
         A stage other than ``distill`` whose directory the run lacks (a run stopped before it,
         or a sweep cell of distillation only) is None, so the methods that need it are refused
         or skipped by name while the others still evaluate."""
         root = Path(root)
         dirs = {f.name: f.name for f in dataclasses.fields(cls) if f.name != "distill"}
-        if (root / SELECT_IL / RECORD).is_file():
-            dirs["finetune_il"] = SELECT_IL
+        for field, pick in (("finetune_ce", SELECT_CE), ("finetune_il", SELECT_IL)):
+            if (root / pick / RECORD).is_file():
+                dirs[field] = pick
         optional = {
             field: root / name if (root / name).is_dir() else None for field, name in dirs.items()
         }

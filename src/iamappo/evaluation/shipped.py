@@ -1,7 +1,8 @@
 """The policies shipped in the package: a ``reproduce --preset paper`` run's final artifacts.
 
 ``src/iamappo/policies/`` holds, for the stages the six methods use (``distill``, ``imitate``,
-``finetune_ce``, ``finetune_il`` and, where the run has it, ``select_il``), each stage's
+``finetune_ce``, ``finetune_il`` and, where the run has them, ``select_ce`` and
+``select_il``), each stage's
 ``artifact.json`` and ``weights.safetensors``, and the run's ``evaluate`` stage
 (``metrics.json`` with its record). :func:`pretrained_artifacts`
 points :mod:`iamappo.evaluation.methods` at them; :func:`export_policies` makes the directory
@@ -17,11 +18,12 @@ from pathlib import Path
 from iamappo.common.artifact import RECORD, read_artifact
 from iamappo.common.errors import CheckpointError
 from iamappo.evaluation.methods import Artifacts
-from iamappo.stages.finetune import SELECT_IL
+from iamappo.stages.finetune import SELECT_CE, SELECT_IL
 
 STAGES = ("distill", "imitate", "finetune_ce", "finetune_il", "evaluate")
-"""The shipped stage directories (and :data:`~iamappo.stages.finetune.SELECT_IL`, IA's pi_s,
-where the run has it)."""
+"""The shipped stage directories (and the picks where the run has them: :data:`PICKS`)."""
+PICKS = (SELECT_CE, SELECT_IL)
+"""The stages whose artifact stands for AT's and IA's pi_s where a run has them."""
 
 
 def policies_dir() -> Path:
@@ -46,17 +48,17 @@ def export_policies(run_dir: str | Path, dest: str | Path | None = None) -> Path
 
     ``dest`` defaults to the package's ``policies/`` (in a source checkout: what gets committed).
     Only recorded files are copied, never checkpoints or logs; every file is checked against its
-    record first. A ``select_il`` that ``dest`` holds and the run has not is removed (it would
-    stand for the run's IA).
+    record first. A ``select_ce`` or ``select_il`` that ``dest`` holds and the run has not is
+    removed (it would stand for the run's AT or IA).
     """
     run, out = Path(run_dir), Path(dest) if dest is not None else policies_dir()
-    selected = (run / SELECT_IL / RECORD).is_file()
-    for stage in (*STAGES, SELECT_IL) if selected else STAGES:
+    picked = tuple(pick for pick in PICKS if (run / pick / RECORD).is_file())
+    for stage in (*STAGES, *picked):
         record = read_artifact(run / stage)
         target = out / stage
         target.mkdir(parents=True, exist_ok=True)
         for name in (*record.files, RECORD):
             shutil.copyfile(run / stage / name, target / name)
-    if not selected:
-        shutil.rmtree(out / SELECT_IL, ignore_errors=True)
+    for pick in set(PICKS) - set(picked):
+        shutil.rmtree(out / pick, ignore_errors=True)
     return out

@@ -12,7 +12,7 @@ from iamappo.common.errors import ConfigError
 from iamappo.env.config import FMAConfig
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.stages.distill import DistillConfig
-from iamappo.stages.finetune import SELECT_IL, FinetuneConfig
+from iamappo.stages.finetune import SELECT_CE, SELECT_IL, FinetuneConfig
 from iamappo.stages.imitate import ImitateConfig
 from iamappo.stages.teacher import TeacherConfig
 
@@ -47,6 +47,47 @@ class Preset:
     finetune_il: FinetuneConfig
     episodes: int
     seconds: dict[str, float]
+    finetune_ce2: FinetuneConfig | None = None
+    """A second AT fine-tuning of the same pi_s (stage ``finetune_ce2``, run beside the
+    others), e.g. at another budget: AT's pi_s is then the better of the two by stage
+    ``select_ce`` (:func:`~iamappo.stages.finetune.pick` on ``pick_episodes`` episodes), and
+    under ``finetune_il.from_at="candidate"`` both are IA's candidates. None: AT is
+    ``finetune_ce``'s."""
+    pick_episodes: int = 0
+    """Episodes on which stages ``select_ce`` and ``select_il`` score every candidate again
+    (:class:`~iamappo.stages.finetune.PickConfig`). 0: ``select_il`` compares AT's pi_s with
+    IA's on IA's own selection scores (``FinetuneConfig.from_at``); ``finetune_ce2`` needs
+    more."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.pick_episodes, bool) or not isinstance(self.pick_episodes, int):
+            raise ConfigError(f"pick_episodes={self.pick_episodes!r}: must be an int >= 0")
+        if self.pick_episodes < 0:
+            raise ConfigError(f"pick_episodes={self.pick_episodes}: must be >= 0 (0: none)")
+        if self.finetune_ce2 is None:
+            if self.pick_episodes and self.finetune_il.from_at != "candidate":
+                raise ConfigError(
+                    f"pick_episodes={self.pick_episodes}: only stages select_ce and select_il "
+                    "pick, and this preset has neither (set finetune_ce2, or "
+                    "finetune_il.from_at=candidate, or pick_episodes=0)"
+                )
+            return
+        if self.finetune_ce2.rule != "ce":
+            raise ConfigError(
+                f"finetune_ce2.rule={self.finetune_ce2.rule!r}: the second AT fine-tuning is "
+                "under the central rule (set finetune_ce2.rule=ce)"
+            )
+        if not self.pick_episodes:
+            raise ConfigError(
+                "finetune_ce2 needs pick_episodes > 0: stage select_ce picks AT's pi_s from "
+                "the two runs on that many episodes (e.g. pick_episodes=1024)"
+            )
+        if self.finetune_il.from_at == "start":
+            raise ConfigError(
+                "finetune_il.from_at=start starts IA from AT's pi_s, which with finetune_ce2 "
+                "is known only after both AT runs: use from_at=candidate (both AT runs are "
+                "IA's candidates) or no, or finetune_ce2=null"
+            )
 
     @property
     def env(self) -> FMAConfig:
@@ -72,6 +113,7 @@ class Preset:
         return self._each(mappo={"device": device}, device=device)
 
     def _each(self, mappo: dict, **flat: object) -> Preset:
+        second = self.finetune_ce2
         return dataclasses.replace(
             self,
             teacher8=self.teacher8.replace(mappo=mappo),
@@ -80,6 +122,7 @@ class Preset:
             imitate=self.imitate.replace(**flat),
             finetune_ce=self.finetune_ce.replace(mappo=mappo),
             finetune_il=self.finetune_il.replace(mappo=mappo),
+            finetune_ce2=None if second is None else second.replace(mappo=mappo),
         )
 
     def override(self, overrides: Mapping[str, Any]) -> Preset:
@@ -88,34 +131,44 @@ class Preset:
         A key that starts with a stage (``teacher8.mappo.total_env_steps``, ``distill.epochs``)
         changes that stage; any other key (``mappo.actor_lr``, ``env.episode_length``,
         ``seed``) changes every stage whose config has it, and must fit at least one. The key
-        ``episodes`` sets the evaluation episodes.
+        ``episodes`` sets the evaluation episodes, ``pick_episodes`` those of the picks
+        (:attr:`pick_episodes`). ``finetune_ce2.FIELD`` on a preset without a second AT
+        fine-tuning makes one, ``finetune_ce``'s config with that change; ``finetune_ce2=null``
+        removes it.
         """
-        changed = self
+        # every change on the fields, the preset built (and checked) once at the end
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         for key, value in overrides.items():
             head, _, rest = key.partition(".")
-            if key == "episodes":
-                changed = dataclasses.replace(changed, episodes=value)
+            if key in ("episodes", "pick_episodes"):
+                fields[key] = value
                 continue
-            targets = [head] if head in STAGES[:-2] and rest else list(STAGES[:-2])
-            path = rest if head in STAGES[:-2] and rest else key
+            if key == "finetune_ce2" and value is None:
+                fields[key] = None
+                continue
+            if head == "finetune_ce2" and rest and fields[head] is None:
+                fields[head] = fields["finetune_ce"]
+            stages = _configured(fields["finetune_ce2"] is not None)
+            targets = [head] if head in stages and rest else list(stages)
+            path = rest if head in stages and rest else key
             hits = 0
             for stage in targets:
-                config = getattr(changed, stage)
+                config = fields[stage]
                 try:
                     data = apply_overrides(type(config), config.to_dict(), {path: value})
                 except ConfigError:
                     if len(targets) == 1:
                         raise
                     continue
-                changed = dataclasses.replace(changed, **{stage: type(config).from_dict(data)})
+                fields[stage] = type(config).from_dict(data)
                 hits += 1
             if hits == 0:
                 raise ConfigError(
                     f"override {key!r} fits no stage of preset {self.name!r}; write "
-                    f"STAGE.FIELD=VALUE with STAGE one of {list(STAGES[:-2])}, or a field "
-                    "some stage has (e.g. mappo.actor_lr, env.episode_length, epochs)"
+                    f"STAGE.FIELD=VALUE with STAGE one of {list(stages)}, or a field some "
+                    "stage has (e.g. mappo.actor_lr, env.episode_length, epochs)"
                 )
-        return changed
+        return Preset(**fields)
 
     @property
     def graph(self) -> dict[str, tuple[str, ...]]:
@@ -123,41 +176,69 @@ class Preset:
         :data:`UPSTREAM`, with what IA's fine-tuning takes from AT's pi_s
         (``finetune_il.from_at``): under ``start``, ``finetune_il`` reads ``finetune_ce``;
         under ``candidate``, the two fine-tunings stay side by side and stage ``select_il``
-        (:func:`~iamappo.stages.finetune.select_il`) after both picks IA's pi_s, which
-        ``evaluate`` reads instead of ``finetune_il``'s."""
+        (:func:`~iamappo.stages.finetune.select_il`, or :func:`~iamappo.stages.finetune.pick`
+        with :attr:`pick_episodes`) after both picks IA's pi_s, which ``evaluate`` reads
+        instead of ``finetune_il``'s. With :attr:`finetune_ce2`, stage ``finetune_ce2`` runs
+        beside ``finetune_ce`` and ``select_ce`` after both picks AT's pi_s, which
+        ``evaluate`` reads instead of ``finetune_ce``'s; ``select_il`` reads both AT runs."""
         graph = dict(UPSTREAM)
         if self.finetune_il.from_at == "start":
             graph["finetune_il"] = (*UPSTREAM["finetune_il"], "finetune_ce")
-        if self.finetune_il.from_at != "candidate":
-            return graph
+        second = self.finetune_ce2 is not None
+        at_runs = ("finetune_ce", "finetune_ce2") if second else ("finetune_ce",)
+        read = {"finetune_ce": SELECT_CE} if second else {}
+        if self.finetune_il.from_at == "candidate":
+            read["finetune_il"] = SELECT_IL
         ordered = {}
         for name, upstream in graph.items():
             ordered[name] = upstream
             if name == "evaluate":
-                ordered[name] = tuple(SELECT_IL if u == "finetune_il" else u for u in upstream)
-            if name == "finetune_il":
-                ordered[SELECT_IL] = (*UPSTREAM["finetune_il"], "finetune_ce", "finetune_il")
+                ordered[name] = tuple(read.get(u, u) for u in upstream)
+            if name == "finetune_ce" and second:
+                ordered["finetune_ce2"] = UPSTREAM["finetune_ce"]
+                ordered[SELECT_CE] = (*UPSTREAM["finetune_ce"], *at_runs)
+            if name == "finetune_il" and SELECT_IL in read.values():
+                ordered[SELECT_IL] = (*UPSTREAM["finetune_il"], *at_runs, "finetune_il")
         return ordered
 
     @property
     def stages(self) -> tuple[str, ...]:
-        """This preset's stage directories, in the order they run: :data:`STAGES`, and
-        ``select_il`` after ``finetune_il`` under ``finetune_il.from_at="candidate"``."""
+        """This preset's stage directories, in the order they run: :data:`STAGES`, ``select_il``
+        after ``finetune_il`` under ``finetune_il.from_at="candidate"``, and ``finetune_ce2``
+        and ``select_ce`` after ``finetune_ce`` with :attr:`finetune_ce2`."""
         return tuple(self.graph)
 
     def eta_minutes(self, jobs: int = 1) -> float:
         """The preset's rough wall time in minutes on 2 CPU cores, its stages one after the
-        other (``jobs=1``) or side by side: then the longest chain of its :attr:`graph`, each
-        stage that shares the CPUs :data:`ONE_THREAD` times slower on its one core (a stage
-        that runs :func:`alone` has both)."""
-        graph, done = self.graph, {}
+        other (``jobs=1``) or side by side as :class:`~iamappo.pipeline.reproduce.Pipeline`
+        runs them: up to ``jobs`` at once, each started in order as soon as its upstream
+        stages have finished, each that shares the CPUs :data:`ONE_THREAD` times slower on its
+        one core (a stage that runs :func:`alone` has both)."""
+        graph = self.graph
         if jobs == 1:
-            return math.fsum(self.seconds[name] for name in graph) / 60
-        for name in graph:  # in order: every stage's upstream comes before it
-            start = max((done[u] for u in graph[name]), default=0.0)
-            own = 1.0 if alone(name, graph) else ONE_THREAD
-            done[name] = start + self.seconds[name] * own
-        return max(done.values()) / 60
+            return math.fsum(self.stage_seconds(name) for name in graph) / 60
+        todo, running, done, now = list(graph), {}, set(), 0.0
+        while todo or running:
+            for name in [s for s in todo if done.issuperset(graph[s])][: jobs - len(running)]:
+                own = 1.0 if alone(name, graph) else ONE_THREAD
+                running[name] = now + self.stage_seconds(name) * own
+                todo.remove(name)
+            name = min(running, key=running.__getitem__)
+            now = running.pop(name)
+            done.add(name)
+        return now / 60
+
+    def stage_seconds(self, name: str) -> float:
+        """Stage ``name``'s rough wall time on 2 CPU cores (:attr:`seconds`); a
+        ``finetune_ce2`` made by an override, ``finetune_ce``'s scaled by the two budgets, and
+        its ``select_ce``, ``select_il``'s."""
+        if name in self.seconds:
+            return self.seconds[name]
+        second, first = self.finetune_ce2, self.finetune_ce
+        if name == "finetune_ce2" and second is not None:
+            ratio = second.mappo.total_env_steps / first.mappo.total_env_steps
+            return self.seconds["finetune_ce"] * ratio
+        return self.seconds.get(SELECT_IL, 1.0) if name == SELECT_CE else 1.0
 
 
 def _preset(
@@ -172,6 +253,7 @@ def _preset(
     seconds: dict[str, float],
     open_points: bool = False,
     ia_takes_at: str = "no",
+    pick_episodes: int = 0,
 ) -> Preset:
     tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
     finetune = {"mappo": tuned, "select_every": SELECT_EVERY, "select_episodes": SELECT_EPISODES}
@@ -198,6 +280,7 @@ def _preset(
         finetune_il=FinetuneConfig(rule="il", from_at=ia_takes_at, **finetune),
         episodes=episodes,
         seconds=seconds,
+        pick_episodes=pick_episodes,
     )
 
 
@@ -229,6 +312,12 @@ UPSTREAM: dict[str, tuple[str, ...]] = {
 }
 """The stage directories each stage reads: what must be finished before it starts (a preset's
 own is :attr:`Preset.graph`)."""
+
+
+def _configured(second_at: bool) -> tuple[str, ...]:
+    """The stages of a preset that take a config (an override's ``STAGE.``): with
+    ``finetune_ce2`` where it has a second AT fine-tuning."""
+    return (*STAGES[:-2], "finetune_ce2") if second_at else STAGES[:-2]
 
 
 def upstream_of(name: str, graph: Mapping[str, tuple[str, ...]] = UPSTREAM) -> set[str]:
@@ -281,9 +370,12 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(dagger_rounds=4, dagger_episodes=128),
         finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
-        seconds=_seconds(280, 290, 270, 80, 410, 440, 35, 15, select_il=6),
+        seconds=_seconds(280, 290, 270, 80, 410, 440, 35, 15, select_il=20),
         open_points=True,
         ia_takes_at="candidate",
+        # pick_episodes: IA's pi_s, its own or AT's, picked on 1,024 more episodes
+        # (docs/assumptions.md, "every pick on 1,024 episodes")
+        pick_episodes=1024,
     ),
     "quick": _preset(
         "quick",

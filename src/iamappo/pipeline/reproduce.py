@@ -6,8 +6,9 @@ Stages, each in its own directory under the run root::
     ->  report
 
 (the F8 teacher learns under the central rule with the F4 teacher as its partner, so it comes
-second), and ``select_il`` before ``evaluate`` when IA's fine-tuning takes AT's pi_s as a
-candidate (:attr:`~iamappo.pipeline.presets.Preset.graph`).
+second), ``select_il`` before ``evaluate`` when IA's fine-tuning takes AT's pi_s as a
+candidate, and ``finetune_ce2`` beside ``finetune_ce`` with ``select_ce`` after both when the
+preset has a second AT fine-tuning (:attr:`~iamappo.pipeline.presets.Preset.graph`).
 
 A stage is cached by its record (``artifact.json``, :mod:`iamappo.common.artifact`): it is
 trusted when the record reads back with every file's sha256 intact, its ``config`` is the one
@@ -48,7 +49,7 @@ from iamappo.env.config import task_overrides
 from iamappo.evaluation.evaluate import evaluate_methods, evaluation_config, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
-from iamappo.pipeline.presets import SELECT_IL, Preset, preset, stage_threads
+from iamappo.pipeline.presets import SELECT_CE, SELECT_IL, Preset, preset, stage_threads
 from iamappo.stages import distill, finetune, imitate, teacher
 
 log = logging.getLogger(__name__)
@@ -200,6 +201,8 @@ class Pipeline:
             "distill": self._distill,
             "imitate": self._imitate,
             "finetune_ce": lambda: self._finetune("finetune_ce", p.finetune_ce),
+            "finetune_ce2": lambda: self._finetune("finetune_ce2", p.finetune_ce2),
+            SELECT_CE: self._select_ce,
             "finetune_il": lambda: self._finetune("finetune_il", p.finetune_il),
             SELECT_IL: self._select_il,
             "evaluate": self._evaluate,
@@ -208,7 +211,7 @@ class Pipeline:
 
     def _run_stages(self) -> dict[str, Path]:
         p, steps = self.preset, self._steps()
-        total = sum(p.seconds.get(name, 1.0) for name in p.stages)
+        total = sum(p.stage_seconds(name) for name in p.stages)
         with tqdm(
             total=total,
             disable=not self.progress,
@@ -223,7 +226,7 @@ class Pipeline:
                 for name in p.stages:
                     bar.set_description_str(f"reproduce {p.name}, stage {name}")
                     steps[name]()
-                    bar.update(p.seconds.get(name, 1.0))
+                    bar.update(p.stage_seconds(name))
         return {name: self.root / name for name in p.stages}
 
     def _run_side_by_side(self, bar: tqdm) -> None:
@@ -254,7 +257,7 @@ class Pipeline:
                     raise error
                 finished.add(name)
                 self.ran += [name] if ran else []
-                bar.update(self.preset.seconds.get(name, 1.0))
+                bar.update(self.preset.stage_seconds(name))
         finally:
             signal.signal(signal.SIGTERM, previous)
             for process in running.values():
@@ -335,8 +338,16 @@ class Pipeline:
             ),
         )
 
+    def _select_ce(self) -> Path:
+        at = self.preset.finetune_ce
+        return self._pick(SELECT_CE, at, ("finetune_ce", "finetune_ce2"))
+
     def _select_il(self) -> Path:
-        config, r = self.preset.finetune_il, self.root
+        p, r = self.preset, self.root
+        if p.pick_episodes:  # IA's own pick first: a tie keeps it
+            at_runs = ("finetune_ce", "finetune_ce2") if p.finetune_ce2 else ("finetune_ce",)
+            return self._pick(SELECT_IL, p.finetune_il, ("finetune_il", *at_runs))
+        config = p.finetune_il
         return self.stage(
             SELECT_IL,
             config,
@@ -345,14 +356,35 @@ class Pipeline:
             ),
         )
 
+    def _pick(self, name: str, under: finetune.FinetuneConfig, runs: Sequence[str]) -> Path:
+        """Stage ``name``: the best of the fine-tunings ``runs`` on the preset's
+        ``pick_episodes`` episodes under ``under``'s rule, seed and device."""
+        r = self.root
+        config = finetune.PickConfig(
+            rule=under.rule,
+            episodes=self.preset.pick_episodes,
+            seed=under.mappo.seed,
+            device=under.mappo.device,
+        )
+        imitate_dir = r / "imitate" if under.rule == "il" else None
+        return self.stage(
+            name,
+            config,
+            lambda out, _: finetune.pick(
+                config, r / "distill", {run: r / run for run in runs}, out, imitate_dir
+            ),
+        )
+
     def _evaluate(self) -> Path:
         p = self.preset
-        left = self.root / SELECT_IL
-        if SELECT_IL not in p.graph and left.is_dir():  # another preset's IA, not this one's
-            with holding(left):
-                self._restart(left)
+        for pick in (SELECT_CE, SELECT_IL):  # another preset's pick, not this one's
+            left = self.root / pick
+            if pick not in p.graph and left.is_dir():
+                with holding(left):
+                    self._restart(left)
         # its record names each artifact by the field it fills: IA's pi_s is "finetune_il"
-        upstream = {("finetune_il" if u == SELECT_IL else u): u for u in p.graph["evaluate"]}
+        fills = {SELECT_CE: "finetune_ce", SELECT_IL: "finetune_il"}
+        upstream = {fills.get(u, u): u for u in p.graph["evaluate"]}
         artifacts = Artifacts(**{field: self.root / u for field, u in upstream.items()})
         names = list(METHODS)
 

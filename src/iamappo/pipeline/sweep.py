@@ -5,7 +5,8 @@ dashboard; Ray 2.60's token authentication on, its default) and stopped when the
 is interrupted (SIGTERM, Ctrl-C); with an address
 (``auto``, ``ray://...`` or ``HOST:PORT``) the same command runs on an existing cluster, whose
 nodes must see the output directory (a shared filesystem). Stages that do not depend on each
-other run side by side (finetune_ce with imitate and finetune_il, seeds with seeds); at most
+other run side by side (finetune_ce and finetune_ce2 with imitate and finetune_il, the picks
+with each other, seeds with seeds); at most
 CPUs / ``cpus_per_trial`` pipelines are in flight, taken in order, so an interrupted sweep has
 finished its first seeds instead of every seed's teachers. Each task asks Ray for
 ``cpus_per_trial`` CPUs and sets its torch threads to what Ray gave it, so the CPUs are never

@@ -17,13 +17,15 @@ or R_at alone.
 
 ``select_il`` writes IA's pi_s of ``from_at="candidate"`` from two finished fine-tunings (the
 pipeline runs them side by side and this after both): an artifact as ``train``'s, without the
-run's files.
+run's files. ``pick`` writes the best of several finished fine-tunings of one pi_s, each scored
+again on episodes of its own (:class:`PickConfig`; the pipeline's ``select_ce`` between AT's
+runs, and ``select_il`` between IA's and AT's where the preset has ``pick_episodes``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +56,9 @@ AT_REWARDS = ("R+R_at", "R_at", "R+R_at+shape")
 SELECT_IL = "select_il"
 """The reproduce run's directory of :func:`select_il`'s artifact, IA's pi_s under
 ``from_at="candidate"`` (a stage of its own, after both fine-tunings)."""
+SELECT_CE = "select_ce"
+"""The reproduce run's directory of AT's pi_s picked by :func:`pick` from AT's fine-tunings
+(``finetune_ce`` and ``finetune_ce2``), where the preset has a second one."""
 
 
 def _default_mappo() -> MAPPOConfig:
@@ -287,7 +292,7 @@ def _scores(
 
 def _write(
     out: str | Path,
-    config: FinetuneConfig,
+    config: FinetuneConfig | PickConfig,
     kept: GaussianActor,
     upstream: dict[str, dict[str, Any]],
     env_config: FMAConfig,
@@ -372,6 +377,67 @@ def select_il(
         "finetune_il": own_artifact.identity(),
     }
     _write(out_dir, config, kept, upstream, env_config, info)
+    return Path(out_dir)
+
+
+@dataclasses.dataclass(frozen=True)
+class PickConfig(ConfigBase):
+    """:func:`pick`: the best of several finished fine-tunings of one pi_s, each scored again
+    under one frozen rule on episodes that none of their selections saw."""
+
+    rule: str = "ce"
+    """The frozen rule of the score: ``ce``, the central rule (AT's pick); ``il``, the imitated
+    pi_f (IA's)."""
+    episodes: int = 1024
+    """Episodes of each candidate's score (seeds :data:`RESCORE_SEED` + ``seed``, those of
+    ``FinetuneConfig.rescore_top``): the mean R(t) per episode of its mean actions."""
+    seed: int = 0
+    """The run's seed (the fine-tunings' ``mappo.seed``)."""
+    device: str = "cpu"
+    """The torch device of the scoring episodes."""
+
+    def validate(self) -> None:
+        self.need(self.rule in RULES, "rule", f"must be one of {list(RULES)}")
+        self.need(self.episodes >= 1, "episodes", "must be >= 1")
+        self.need(self.seed >= 0, "seed", "must be >= 0")
+
+
+def pick(
+    config: PickConfig,
+    distill_dir: str | Path,
+    candidates: Mapping[str, str | Path],
+    out_dir: str | Path,
+    imitate_dir: str | Path | None = None,
+) -> Path:
+    """The best of ``candidates`` (name -> a finished fine-tuning of the pi_s of
+    ``distill_dir``, under either rule), each scored under ``config.rule`` on
+    ``config.episodes`` episodes of seed :data:`RESCORE_SEED` + ``config.seed``: its actor is
+    written into ``out_dir`` as a ``finetune`` artifact of rule ``config.rule`` (the rule it
+    acts under), its upstream naming each candidate, ``info`` every candidate's score and which
+    was kept (``picked``; a tie keeps the first named). ``imitate_dir`` (pi_f) is needed under
+    rule ``il`` and checked against every candidate fine-tuned under it. Returns ``out_dir``.
+    """
+    if not candidates:
+        raise ConfigError("pick needs at least one candidate fine-tuning (candidates is empty)")
+    rule, upstream = frozen_rule(config.rule, distill_dir, imitate_dir, config.device)
+    student = read_artifact(distill_dir, stage="distill")
+    upstream = {"distill": student.identity(), **upstream}
+    env_config = FMAConfig.from_dict(student.env or {})
+    score = selection_score(
+        env_config, rule, config.episodes, RESCORE_SEED + config.seed, config.device
+    )
+    scores: dict[str, float] = {}
+    best: tuple[str, GaussianActor] | None = None
+    for name, run_dir in candidates.items():
+        trained_under = read_artifact(run_dir, stage=STAGE).config.get("rule")
+        under = imitate_dir if trained_under == "il" else None
+        actor, artifact = load(run_dir, distill_dir, under, device=config.device)
+        upstream[name] = artifact.identity()
+        scores[name] = float(score(actor))
+        if best is None or scores[name] > scores[best[0]]:
+            best = (name, actor)
+    assert best is not None
+    _write(out_dir, config, best[1], upstream, env_config, {"picked": best[0], "scores": scores})
     return Path(out_dir)
 
 
