@@ -456,10 +456,18 @@ def test_pick_keeps_the_best_candidate_on_its_own_episodes_under_its_rule(
     other = make_student(tmp_path / "other_student", seed=1)
     with pytest.raises(CheckpointError, match="distill run"):
         finetune.pick(ce_pick, other, at_runs, tmp_path / "other")
-    for bad, field in (({"rule": "lf"}, "rule"), ({"episodes": 0}, "episodes")):
+    # IA's run is checked against the pi_f it is scored under
+    other_pi_f = make_pi_f(tmp_path / "other_imitate", student, seed=1)
+    with pytest.raises(CheckpointError, match="imitate run"):
+        finetune.pick(pick, student, runs, tmp_path / "other_pi_f", other_pi_f)
+    for bad, field in (
+        ({"rule": "lf"}, "rule"),
+        ({"episodes": 0}, "episodes"),
+        ({"seed": -1}, "seed"),
+    ):
         with pytest.raises(ConfigError, match=rf"PickConfig\.{field}"):
             finetune.PickConfig(**bad)
-    assert not any((tmp_path / d).exists() for d in ("none", "no_pi_f", "other"))
+    assert not any((tmp_path / d).exists() for d in ("none", "no_pi_f", "other", "other_pi_f"))
 
 
 def test_the_six_methods_compose_the_right_parts(tmp_path: Path) -> None:

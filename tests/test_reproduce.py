@@ -320,7 +320,7 @@ def test_a_second_at_fine_tuning_runs_beside_the_others_and_both_picks_read_it(
     # evaluate 2 and report 8, alone
     assert two.eta_minutes(jobs=2) == pytest.approx(23.2 / 60)
     assert two.eta_minutes(jobs=1) == pytest.approx((SMOKE.eta_minutes() * 60 + 4 + 1 + 1) / 60)
-    pipeline = Pipeline(root, two, progress=False)  # side by side: test_sweep's schedule
+    pipeline = Pipeline(root, two, progress=False)  # one at a time; test_sweep: side by side
     pipeline.run()
     assert pipeline.ran == ["finetune_ce2", "select_ce", "select_il", "evaluate", "report"]
     at, ia = read_artifact(root / "select_ce"), read_artifact(root / "select_il")
@@ -352,9 +352,13 @@ def test_a_second_at_fine_tuning_runs_beside_the_others_and_both_picks_read_it(
     # without the second run: select_il picks between IA's run and AT's on the same episodes
     one = two.override({"finetune_ce2": None})
     assert one.graph["select_il"] == ("distill", "imitate", "finetune_ce", "finetune_il")
+    evaluated = read_artifact(root / "evaluate").upstream
     pipeline = Pipeline(root, one, progress=False)
     pipeline.run()
-    assert pipeline.ran == ["select_il", "evaluate", "report"]
+    # the evaluation runs again only if what it reads changed: AT is finetune_ce's now
+    now = {"finetune_ce": "finetune_ce", "finetune_il": "select_il"}
+    moved = any(read_artifact(root / d).identity() != evaluated[f] for f, d in now.items())
+    assert pipeline.ran == ["select_il", *(["evaluate", "report"] if moved else [])]
     assert not (root / "select_ce").exists() or not (root / "select_ce" / RECORD).exists()
     assert Artifacts.in_run(root).finetune_ce == root / "finetune_ce"
     assert set(read_artifact(root / "select_il").info["scores"]) == {"finetune_il", "finetune_ce"}
@@ -379,6 +383,14 @@ def test_a_second_at_fine_tuning_and_the_picks_refuse_what_cannot_run() -> None:
         SMOKE.override({"finetune_ce2.rule": "il", "pick_episodes": 4})
     with pytest.raises(ConfigError, match="pick_episodes=-1"):
         dataclasses.replace(SMOKE, pick_episodes=-1)
+    # a second AT run made by an override is finetune_ce's final config, in either order
+    made = {"finetune_ce2.mappo.total_env_steps": 1600, "pick_episodes": 4}
+    first = SMOKE.override({**made, "finetune_ce.w_at": 2.0}).finetune_ce2
+    assert first == SMOKE.override({"finetune_ce.w_at": 2.0, **made}).finetune_ce2
+    assert (first.w_at, first.mappo.total_env_steps) == (2.0, 1600)
+    # the picks' episodes are those rescore_top selects on: not both
+    with pytest.raises(ConfigError, match=r"finetune_il\.rescore_top=1: the picks score"):
+        PRESETS["paper"].override({"finetune_il.rescore_top": 1})
     # a bare key reaches the second AT run too
     two = SMOKE.override({"finetune_ce2.mappo.total_env_steps": 1600, "pick_episodes": 4})
     assert two.override({"mappo.actor_lr": 1e-4}).finetune_ce2.mappo.actor_lr == 1e-4

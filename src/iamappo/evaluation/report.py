@@ -110,14 +110,6 @@ class Claim:
     numbers: str
 
 
-def _fine_tunings(root: Path) -> dict[str, Path]:
-    """Fig. 4b's runs by label: AT's (and its second run's, where the run has one) and IA's."""
-    runs = {"AT (under CE)": root / "finetune_ce"}
-    if (root / "finetune_ce2" / "metrics.csv").is_file():
-        runs["AT, second run (under CE)"] = root / "finetune_ce2"
-    return runs | {"IA (under IL)": root / "finetune_il"}
-
-
 def r_at_trend(
     metrics_csv: str | Path, fraction: float = 0.2, column: str = "episode/R_at"
 ) -> tuple[float, float]:
@@ -315,7 +307,11 @@ def write_report(
         plot_returns(methods, out / "fig3_returns.png"),
         plot_events(methods, out / "fig4a_events.png"),
         plot_r_at_parts(methods, out / "fig4c_r_at_parts.png"),
-        plot_curves(_fine_tunings(root), out / "fig4b_r_at.png", ["episode/R_at", "episode/R"]),
+        plot_curves(
+            {"AT (under CE)": root / "finetune_ce", "IA (under IL)": root / "finetune_il"},
+            out / "fig4b_r_at.png",
+            ["episode/R_at", "episode/R"],
+        ),
     ]
     curves = []
     for name in ("teacher8", "teacher4", "distill", "imitate"):
@@ -397,8 +393,7 @@ is IL's margin over it.
 
 ![Fig. 4b](fig4b_r_at.png)
 
-Training episodes of the AT (under CE; both runs where the preset has a second) and IA (under
-IL) runs, trailing mean over 10 iterations; the R_at claims read `finetune_ce` and `finetune_il`.
+Training episodes of the AT (under CE) and IA (under IL) runs, trailing mean over 10 iterations.
 
 ![R_at's parts](fig4c_r_at_parts.png)
 

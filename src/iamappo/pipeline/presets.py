@@ -64,11 +64,22 @@ class Preset:
             raise ConfigError(f"pick_episodes={self.pick_episodes!r}: must be an int >= 0")
         if self.pick_episodes < 0:
             raise ConfigError(f"pick_episodes={self.pick_episodes}: must be >= 0 (0: none)")
+        runs = {"finetune_ce": self.finetune_ce, "finetune_il": self.finetune_il}
+        runs |= {"finetune_ce2": self.finetune_ce2} if self.finetune_ce2 is not None else {}
+        rescored = [name for name, config in runs.items() if config.rescore_top]
+        if self.pick_episodes and rescored:
+            raise ConfigError(
+                f"pick_episodes={self.pick_episodes} with {rescored[0]}.rescore_top="
+                f"{runs[rescored[0]].rescore_top}: the picks score on the episodes that "
+                f"rescore_top selected on, so they would not be fresh (set {rescored[0]}."
+                "rescore_top=0, or pick_episodes=0)"
+            )
         if self.finetune_ce2 is None:
             if self.pick_episodes and self.finetune_il.from_at != "candidate":
                 raise ConfigError(
                     f"pick_episodes={self.pick_episodes}: only stages select_ce and select_il "
-                    "pick, and this preset has neither (set finetune_ce2, or "
+                    "pick, and this preset has neither (add a second AT fine-tuning, e.g. "
+                    "finetune_ce2.mappo.total_env_steps=2000000, or set "
                     "finetune_il.from_at=candidate, or pick_episodes=0)"
                 )
             return
@@ -85,8 +96,8 @@ class Preset:
         if self.finetune_il.from_at == "start":
             raise ConfigError(
                 "finetune_il.from_at=start starts IA from AT's pi_s, which with finetune_ce2 "
-                "is known only after both AT runs: use from_at=candidate (both AT runs are "
-                "IA's candidates) or no, or finetune_ce2=null"
+                "is known only after both AT runs: set finetune_il.from_at=candidate (both AT "
+                "runs are IA's candidates) or finetune_il.from_at=no, or finetune_ce2=null"
             )
 
     @property
@@ -136,8 +147,10 @@ class Preset:
         fine-tuning makes one, ``finetune_ce``'s config with that change; ``finetune_ce2=null``
         removes it.
         """
-        # every change on the fields, the preset built (and checked) once at the end
+        # every change on the fields, the preset built (and checked) once at the end; a second
+        # AT run made here is finetune_ce's final config with its own changes, whatever order
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        made: dict[str, Any] | None = None if self.finetune_ce2 is not None else {}
         for key, value in overrides.items():
             head, _, rest = key.partition(".")
             if key in ("episodes", "pick_episodes"):
@@ -146,8 +159,9 @@ class Preset:
             if key == "finetune_ce2" and value is None:
                 fields[key] = None
                 continue
-            if head == "finetune_ce2" and rest and fields[head] is None:
-                fields[head] = fields["finetune_ce"]
+            if head == "finetune_ce2" and rest and made is not None:
+                made[rest] = value
+                fields[head] = fields[head] or fields["finetune_ce"]
             stages = _configured(fields["finetune_ce2"] is not None)
             targets = [head] if head in stages and rest else list(stages)
             path = rest if head in stages and rest else key
@@ -168,6 +182,10 @@ class Preset:
                     f"STAGE.FIELD=VALUE with STAGE one of {list(stages)}, or a field some "
                     "stage has (e.g. mappo.actor_lr, env.episode_length, epochs)"
                 )
+        if made and fields["finetune_ce2"] is not None:
+            first = fields["finetune_ce"]
+            data = apply_overrides(type(first), first.to_dict(), made)
+            fields["finetune_ce2"] = type(first).from_dict(data)
         return Preset(**fields)
 
     @property

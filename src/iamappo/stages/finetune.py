@@ -383,7 +383,8 @@ def select_il(
 @dataclasses.dataclass(frozen=True)
 class PickConfig(ConfigBase):
     """:func:`pick`: the best of several finished fine-tunings of one pi_s, each scored again
-    under one frozen rule on episodes that none of their selections saw."""
+    under one frozen rule on episodes that their selections did not play (those of
+    ``FinetuneConfig.rescore_top``: a pipeline refuses both at once)."""
 
     rule: str = "ce"
     """The frozen rule of the score: ``ce``, the central rule (AT's pick); ``il``, the imitated
@@ -450,9 +451,10 @@ def load(
 ) -> tuple[GaussianActor, Artifact]:
     """(fine-tuned pi_s on ``device``, its record); never executes code.
 
-    ``record.config`` is the FinetuneConfig dict. Refuses it (CheckpointError) if it was
-    fine-tuned under another rule than ``rule`` (``"ce"``/``"il"``), from another pi_s than
-    the one in ``distill_dir``, or under another pi_f than the one in ``imitate_dir``.
+    ``record.config`` is the FinetuneConfig dict (a :func:`pick`'s: its PickConfig). Refuses it
+    (CheckpointError) if it was fine-tuned under another rule than ``rule`` (``"ce"``/``"il"``),
+    from another pi_s than the one in ``distill_dir``, or under another pi_f than the one in
+    ``imitate_dir``.
     """
     artifact = read_artifact(run_dir, stage=STAGE, kind="actor")
     actor = artifact.module(GaussianActor, device)
