@@ -32,7 +32,7 @@ from iamappo.common.errors import ConfigError
 from iamappo.hierarchy.rollout import Policy, actor_policy, heuristic_policy
 from iamappo.hierarchy.rules import DivisionRule, LearnedRule, make_rule
 from iamappo.stages import distill, finetune, imitate
-from iamappo.stages.finetune import SELECT_CE, SELECT_IL
+from iamappo.stages.finetune import PICKS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +89,7 @@ class Artifacts:
         or skipped by name while the others still evaluate."""
         root = Path(root)
         dirs = {f.name: f.name for f in dataclasses.fields(cls) if f.name != "distill"}
-        for field, pick in (("finetune_ce", SELECT_CE), ("finetune_il", SELECT_IL)):
+        for field, pick in PICKS.items():
             if (root / pick / RECORD).is_file():
                 dirs[field] = pick
         optional = {

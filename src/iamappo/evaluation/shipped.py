@@ -18,12 +18,11 @@ from pathlib import Path
 from iamappo.common.artifact import RECORD, read_artifact
 from iamappo.common.errors import CheckpointError
 from iamappo.evaluation.methods import Artifacts
-from iamappo.stages.finetune import SELECT_CE, SELECT_IL
+from iamappo.stages.finetune import PICKS
 
 STAGES = ("distill", "imitate", "finetune_ce", "finetune_il", "evaluate")
-"""The shipped stage directories (and the picks where the run has them: :data:`PICKS`)."""
-PICKS = (SELECT_CE, SELECT_IL)
-"""The stages whose artifact stands for AT's and IA's pi_s where a run has them."""
+"""The shipped stage directories (and the picks where the run has them:
+:data:`~iamappo.stages.finetune.PICKS`)."""
 
 
 def policies_dir() -> Path:
@@ -52,13 +51,13 @@ def export_policies(run_dir: str | Path, dest: str | Path | None = None) -> Path
     removed (it would stand for the run's AT or IA).
     """
     run, out = Path(run_dir), Path(dest) if dest is not None else policies_dir()
-    picked = tuple(pick for pick in PICKS if (run / pick / RECORD).is_file())
+    picked = tuple(pick for pick in PICKS.values() if (run / pick / RECORD).is_file())
     for stage in (*STAGES, *picked):
         record = read_artifact(run / stage)
         target = out / stage
         target.mkdir(parents=True, exist_ok=True)
         for name in (*record.files, RECORD):
             shutil.copyfile(run / stage / name, target / name)
-    for pick in set(PICKS) - set(picked):
+    for pick in set(PICKS.values()) - set(picked):
         shutil.rmtree(out / pick, ignore_errors=True)
     return out

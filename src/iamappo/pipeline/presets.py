@@ -202,8 +202,7 @@ class Preset:
         graph = dict(UPSTREAM)
         if self.finetune_il.from_at == "start":
             graph["finetune_il"] = (*UPSTREAM["finetune_il"], "finetune_ce")
-        second = self.finetune_ce2 is not None
-        at_runs = ("finetune_ce", "finetune_ce2") if second else ("finetune_ce",)
+        second, at_runs = self.finetune_ce2 is not None, self.at_runs
         read = {"finetune_ce": SELECT_CE} if second else {}
         if self.finetune_il.from_at == "candidate":
             read["finetune_il"] = SELECT_IL
@@ -218,6 +217,13 @@ class Preset:
             if name == "finetune_il" and SELECT_IL in read.values():
                 ordered[SELECT_IL] = (*UPSTREAM["finetune_il"], *at_runs, "finetune_il")
         return ordered
+
+    @property
+    def at_runs(self) -> tuple[str, ...]:
+        """The stage directories of AT's fine-tunings: ``finetune_ce``, and ``finetune_ce2``
+        with :attr:`finetune_ce2`."""
+        second = ("finetune_ce2",) if self.finetune_ce2 is not None else ()
+        return ("finetune_ce", *second)
 
     @property
     def stages(self) -> tuple[str, ...]:

@@ -51,6 +51,7 @@ from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
 from iamappo.pipeline.presets import SELECT_CE, SELECT_IL, Preset, preset, stage_threads
 from iamappo.stages import distill, finetune, imitate, teacher
+from iamappo.stages.finetune import PICKS
 
 log = logging.getLogger(__name__)
 
@@ -339,14 +340,12 @@ class Pipeline:
         )
 
     def _select_ce(self) -> Path:
-        at = self.preset.finetune_ce
-        return self._pick(SELECT_CE, at, ("finetune_ce", "finetune_ce2"))
+        return self._pick(SELECT_CE, self.preset.finetune_ce, self.preset.at_runs)
 
     def _select_il(self) -> Path:
         p, r = self.preset, self.root
         if p.pick_episodes:  # IA's own pick first: a tie keeps it
-            at_runs = ("finetune_ce", "finetune_ce2") if p.finetune_ce2 else ("finetune_ce",)
-            return self._pick(SELECT_IL, p.finetune_il, ("finetune_il", *at_runs))
+            return self._pick(SELECT_IL, p.finetune_il, ("finetune_il", *p.at_runs))
         config = p.finetune_il
         return self.stage(
             SELECT_IL,
@@ -377,13 +376,13 @@ class Pipeline:
 
     def _evaluate(self) -> Path:
         p = self.preset
-        for pick in (SELECT_CE, SELECT_IL):  # another preset's pick, not this one's
+        for pick in PICKS.values():  # another preset's pick, not this one's
             left = self.root / pick
             if pick not in p.graph and left.is_dir():
                 with holding(left):
                     self._restart(left)
         # its record names each artifact by the field it fills: IA's pi_s is "finetune_il"
-        fills = {SELECT_CE: "finetune_ce", SELECT_IL: "finetune_il"}
+        fills = {pick: field for field, pick in PICKS.items()}
         upstream = {fills.get(u, u): u for u in p.graph["evaluate"]}
         artifacts = Artifacts(**{field: self.root / u for field, u in upstream.items()})
         names = list(METHODS)

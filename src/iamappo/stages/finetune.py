@@ -59,6 +59,8 @@ SELECT_IL = "select_il"
 SELECT_CE = "select_ce"
 """The reproduce run's directory of AT's pi_s picked by :func:`pick` from AT's fine-tunings
 (``finetune_ce`` and ``finetune_ce2``), where the preset has a second one."""
+PICKS = {"finetune_ce": SELECT_CE, "finetune_il": SELECT_IL}
+"""The stage that stands for each fine-tuning's pi_s where a run has it: AT's, IA's."""
 
 
 def _default_mappo() -> MAPPOConfig:
