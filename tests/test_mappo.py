@@ -190,23 +190,33 @@ def test_resume_under_another_configuration_is_refused(tmp_path: Path) -> None:
         run(tmp_path, TINY, resume=True)
 
 
+KILLED = MAPPOConfig(
+    num_envs=8,
+    rollout_steps=10,
+    total_env_steps=8 * 10 * 40,
+    update_epochs=4,
+    num_minibatches=2,
+    hidden_sizes=(32, 32),
+    checkpoint_every=1,
+)
+"""The run of the kill test: 40 iterations, a checkpoint after each."""
+
+
+@pytest.mark.usefixtures("one_thread")
 def test_kill_and_resume_equals_uninterrupted(tmp_path: Path) -> None:
     script = textwrap.dedent(
         f"""
         import sys, torch
         torch.set_num_threads(1)
         sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from test_mappo import ENV, TASK, meta
-        from iamappo.mappo import MAPPOConfig
+        from test_mappo import ENV, KILLED, TASK, meta
         from iamappo.mappo.trainer import train
-        config = MAPPOConfig(num_envs=8, rollout_steps=10, total_env_steps=8 * 10 * 40,
-                             update_epochs=4, num_minibatches=2, hidden_sizes=(32, 32),
-                             checkpoint_every=1)
-        train(ENV, config, TASK, sys.argv[1], meta(config), resume=True, progress=False)
+        train(ENV, KILLED, TASK, sys.argv[1], meta(KILLED), resume=True, progress=False)
         """
     )
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, "-c", script, str(tmp_path / "whole")], check=True, env=env)
+    # the uninterrupted run here, on one thread as the processes: the same numbers
+    train(ENV, KILLED, TASK, tmp_path / "whole", meta(KILLED), progress=False)
     victim = subprocess.Popen([sys.executable, "-c", script, str(tmp_path / "killed")], env=env)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:

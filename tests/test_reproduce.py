@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import shutil
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -21,8 +23,10 @@ from iamappo.evaluation.evaluate import evaluate_methods, read_metrics, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
 from iamappo.evaluation.shipped import export_policies
+from iamappo.pipeline import reproduce
 from iamappo.pipeline.presets import (
     PRESETS,
+    SELECT_IL,
     STAGES,
     UPSTREAM,
     alone,
@@ -101,6 +105,46 @@ def test_a_second_run_reruns_nothing(smoke_run: Path, tmp_path: Path) -> None:
     again = Pipeline(root, SMOKE, progress=False)
     again.run()
     assert again.ran == []
+
+
+def test_current_says_which_stages_would_run_and_writes_nothing(
+    smoke_run: Path, tmp_path: Path
+) -> None:
+    root = copy(smoke_run, tmp_path)
+    before = {p: p.stat().st_mtime_ns for p in root.rglob("*")}
+    assert [Pipeline(root, SMOKE, progress=False).current(n) for n in STAGES] == [True] * 8
+    # judged against the upstream records as they are: imitate's own config changed
+    changed = Pipeline(root, SMOKE.override({"imitate.lr": 2e-3}), progress=False)
+    assert [n for n in STAGES if not changed.current(n)] == ["imitate"]
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("*")} == before
+    pipeline = Pipeline(root, SMOKE, progress=False)
+    (root / SELECT_IL).mkdir()  # another preset's pick, which evaluate empties
+    assert not pipeline.current("evaluate") and pipeline.current("report")
+    (root / SELECT_IL).rmdir()
+    (root / "distill" / RECORD).unlink()  # no record: it runs, and so does what reads it
+    assert not pipeline.current("distill") and not pipeline.current("imitate")
+
+
+def test_side_by_side_a_process_starts_for_each_stage_that_runs_and_no_other(
+    smoke_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = copy(smoke_run, tmp_path)
+    spawn, started = multiprocessing.get_context("spawn"), []
+
+    class Recording:  # the spawn context, noting which stage each process is for
+        def Queue(self) -> Any:
+            return spawn.Queue()
+
+        def Process(self, target: Any, args: tuple) -> Any:
+            started.append(args[2])
+            return spawn.Process(target=target, args=args)
+
+    monkeypatch.setattr(reproduce.multiprocessing, "get_context", lambda method: Recording())
+    (root / "report" / RECORD).unlink()
+    pipeline = Pipeline(root, SMOKE, progress=False, jobs=2)
+    pipeline.run()
+    assert started == pipeline.ran == ["report"]
+    assert read_artifact(root / "report").config == read_artifact(smoke_run / "report").config
 
 
 @pytest.mark.slow  # about 60 s: eight spawned stage processes, each importing torch

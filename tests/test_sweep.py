@@ -20,7 +20,7 @@ pytest.importorskip("ray")
 pytest.importorskip("rliable")
 
 from iamappo.cli import main
-from iamappo.common.artifact import WEIGHTS, read_artifact
+from iamappo.common.artifact import RECORD, WEIGHTS, read_artifact
 from iamappo.common.errors import ConfigError
 from iamappo.pipeline.presets import STAGES, preset
 from iamappo.pipeline.reproduce import reproduce
@@ -211,6 +211,20 @@ def test_a_second_sweep_reruns_nothing(smoke_sweep) -> None:
     assert again.ran == [] and again.failures == []
     with pytest.raises(ConfigError, match="holds another sweep"):
         sweep(root, "smoke", [0, 1, 2], progress=False, reps=REPS)
+
+
+def test_a_stage_current_with_all_its_upstream_is_no_task(smoke_sweep, tmp_path: Path) -> None:
+    root = Path(shutil.copytree(smoke_sweep[0], tmp_path / "s"))
+    cells, fake = grid_cells(()), OrderedRay()
+    plans = {cells[0].name: preset("smoke")}
+    ran, failures = _schedule(fake, root, plans, cells, [0, 1], 1, False, "cpu", 2)
+    assert fake.log == [] and ran == [] and failures == []  # a finished sweep: no task at all
+    (root / "seed-1" / "finetune_il" / RECORD).unlink()  # finetune_il runs, and what reads it
+    ran, failures = _schedule(fake, root, plans, cells, [0, 1], 1, False, "cpu", 2)
+    submitted = [(seed, stage) for kind, seed, stage in fake.log if kind == "submit"]
+    assert submitted == [(1, "finetune_il"), (1, "evaluate"), (1, "report")]
+    assert fake.deps[1, "finetune_il"] == set() and fake.deps[1, "report"] == {(1, "evaluate")}
+    assert fake.deps[1, "evaluate"] == {(1, "finetune_il")} and failures == []
 
 
 @pytest.mark.slow

@@ -25,6 +25,7 @@ the root with :data:`MARKER`, by which the stage commands refuse to write into i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import multiprocessing
@@ -58,6 +59,20 @@ log = logging.getLogger(__name__)
 MARKER = "pipeline.json"
 """The file that marks a directory as a reproduce run's root: its preset and seed (JSON)."""
 MARKER_FORMAT = "iamappo-pipeline"
+
+
+@dataclasses.dataclass(frozen=True)
+class StagePlan:
+    """What one stage of a preset does: the ``config`` its record must hold, ``run(out_dir,
+    resume)`` that does the work and writes the record, the stage directories it reads
+    (``upstream``: None, the stage's own in the preset's :attr:`Preset.graph`; or a map from
+    each name its record keeps an upstream under to the directory read), and ``leftovers``,
+    directories emptied before it, whether it runs or not (another preset's picks)."""
+
+    config: Mapping[str, Any] | ConfigBase
+    run: Callable[[Path, bool], Any]
+    upstream: Sequence[str] | Mapping[str, str] | None = None
+    leftovers: tuple[Path, ...] = ()
 
 
 class Pipeline:
@@ -95,9 +110,7 @@ class Pipeline:
         or maps each name its record keeps an upstream under to the directory read.
         """
         out = self.root / name
-        upstream = self.preset.graph[name] if upstream is None else upstream
-        named = upstream if isinstance(upstream, Mapping) else {u: u for u in upstream}
-        ids = {key: read_artifact(self.root / u).identity() for key, u in named.items()}
+        ids = self._upstream_ids(name, upstream)
         fresh = not out.exists()
         with holding(out):  # the stage's own lock too: a library call may write it directly
             if has_artifact(out):
@@ -119,6 +132,29 @@ class Pipeline:
                     run(out, False)
         self.ran.append(name)
         return out
+
+    def current(self, name: str) -> bool:
+        """True if stage ``name`` of this preset would not run: its record is current and it
+        has no leftovers to empty. Reads only (no lock, no write); False where an upstream
+        stage has no record yet."""
+        plan = self._plans()[name]()
+        out = self.root / name
+        if plan.leftovers or not has_artifact(out):
+            return False
+        try:
+            ids = self._upstream_ids(name, plan.upstream)
+        except CheckpointError:
+            return False
+        return self._stale(out, plan.config, ids) is None
+
+    def _upstream_ids(
+        self, name: str, upstream: Sequence[str] | Mapping[str, str] | None
+    ) -> dict[str, Any]:
+        """The identities of the artifacts stage ``name`` reads, by the names its record keeps
+        them under."""
+        upstream = self.preset.graph[name] if upstream is None else upstream
+        named = upstream if isinstance(upstream, Mapping) else {u: u for u in upstream}
+        return {key: read_artifact(self.root / u).identity() for key, u in named.items()}
 
     @staticmethod
     def _restart(out: Path) -> None:
@@ -194,21 +230,36 @@ class Pipeline:
         self._steps()[name]()
         return len(self.ran) > before
 
-    def _steps(self) -> dict[str, Callable[[], Path]]:
+    def _plans(self) -> dict[str, Callable[[], StagePlan]]:
         p = self.preset
         return {
             "teacher8": lambda: self._teacher("teacher8", p.teacher8),
             "teacher4": lambda: self._teacher("teacher4", p.teacher4),
             "distill": self._distill,
             "imitate": self._imitate,
-            "finetune_ce": lambda: self._finetune("finetune_ce", p.finetune_ce),
-            "finetune_ce2": lambda: self._finetune("finetune_ce2", p.finetune_ce2),
+            "finetune_ce": lambda: self._finetune(p.finetune_ce),
+            "finetune_ce2": lambda: self._finetune(p.finetune_ce2),
             SELECT_CE: self._select_ce,
-            "finetune_il": lambda: self._finetune("finetune_il", p.finetune_il),
+            "finetune_il": lambda: self._finetune(p.finetune_il),
             SELECT_IL: self._select_il,
             "evaluate": self._evaluate,
             "report": self._report,
         }
+
+    def _steps(self) -> dict[str, Callable[[], Path]]:
+        """Each stage carried out: its leftovers emptied, then :meth:`stage`."""
+
+        def step(name: str, plan: Callable[[], StagePlan]) -> Callable[[], Path]:
+            def carry_out() -> Path:
+                chosen = plan()
+                for left in chosen.leftovers:
+                    with holding(left):
+                        self._restart(left)
+                return self.stage(name, chosen.config, chosen.run, chosen.upstream)
+
+            return carry_out
+
+        return {name: step(name, plan) for name, plan in self._plans().items()}
 
     def _run_stages(self) -> dict[str, Path]:
         p, steps = self.preset, self._steps()
@@ -231,10 +282,11 @@ class Pipeline:
         return {name: self.root / name for name in p.stages}
 
     def _run_side_by_side(self, bar: tqdm) -> None:
-        """Every stage in its own process, up to ``jobs`` at once, each started as soon as its
-        upstream stages have finished, with ``cpus // jobs`` torch threads (at least one), or
-        every CPU where nothing can run beside it (:func:`~iamappo.pipeline.presets.
-        stage_threads`). The first failure stops the others and is raised here."""
+        """Every stage that would run (:meth:`current`) in its own process, up to ``jobs`` at
+        once, each started as soon as its upstream stages have finished, with ``cpus // jobs``
+        torch threads (at least one), or every CPU where nothing can run beside it
+        (:func:`~iamappo.pipeline.presets.stage_threads`); a current stage is passed over
+        without a process. The first failure stops the others and is raised here."""
         context = multiprocessing.get_context("spawn")
         cpus = len(os.sched_getaffinity(0))
         results = context.Queue()
@@ -243,13 +295,20 @@ class Pipeline:
         previous = signal.signal(signal.SIGTERM, _interrupt)  # so that `finally` stops them
         try:
             while todo or running:
-                for name in [s for s in todo if finished.issuperset(graph[s])]:
-                    if len(running) == self.jobs:
-                        break
+                ready = [s for s in todo if finished.issuperset(graph[s])]
+                cached = [s for s in ready if self.current(s)]
+                for name in cached:
+                    todo.remove(name)
+                    finished.add(name)
+                    bar.update(self.preset.stage_seconds(name))
+                if cached:  # what they were upstream of may be ready now
+                    continue
+                for name in ready[: self.jobs - len(running)]:
                     threads = stage_threads(name, cpus, self.jobs, graph)
                     args = (str(self.root), self.preset, name, self.device, threads, results)
-                    running[name] = context.Process(target=_stage_process, args=args)
-                    running[name].start()
+                    process = context.Process(target=_stage_process, args=args)
+                    process.start()
+                    running[name] = process  # only once started: `finally` stops it
                     todo.remove(name)
                 bar.set_description_str(f"reproduce {self.preset.name}, {', '.join(running)}")
                 name, ran, error = self._next_result(results, running)
@@ -297,67 +356,62 @@ class Pipeline:
             failure.__cause__ = TrainingError(f"in stage {name}'s process:\n{trace}")
             return name, ran, failure
 
-    def _teacher(self, name: str, config: teacher.TeacherConfig) -> Path:
+    def _teacher(self, name: str, config: teacher.TeacherConfig) -> StagePlan:
         upstream = self.preset.graph[name] if config.division == "central" else ()
         partners = [self.root / up for up in upstream]  # keyed by each record's formation
-        return self.stage(
-            name,
+        return StagePlan(
             config,
             lambda out, resume: teacher.train(config, out, resume, self.progress, partners),
             upstream,
         )
 
-    def _distill(self) -> Path:
+    def _distill(self) -> StagePlan:
         config = self.preset.distill
         teachers = [self.root / "teacher8", self.root / "teacher4"]
-        return self.stage(
-            "distill",
+        return StagePlan(
             config,
             lambda out, resume: distill.train(config, teachers, out, resume, self.progress),
         )
 
-    def _imitate(self) -> Path:
+    def _imitate(self) -> StagePlan:
         config = self.preset.imitate
-        return self.stage(
-            "imitate",
+        return StagePlan(
             config,
             lambda out, resume: imitate.train(
                 config, self.root / "distill", out, resume, self.progress
             ),
         )
 
-    def _finetune(self, name: str, config: finetune.FinetuneConfig) -> Path:
+    def _finetune(self, config: finetune.FinetuneConfig) -> StagePlan:
         under = self.root / "imitate" if config.rule == "il" else None
         if config.from_at == "candidate":  # trained as the paper's, picked by select_il
             config = config.replace(from_at="no")
         at = self.root / "finetune_ce" if config.from_at != "no" else None
-        return self.stage(
-            name,
+        return StagePlan(
             config,
             lambda out, resume: finetune.train(
                 config, self.root / "distill", out, under, resume, self.progress, at
             ),
         )
 
-    def _select_ce(self) -> Path:
-        return self._pick(SELECT_CE, self.preset.finetune_ce, self.preset.at_runs)
+    def _select_ce(self) -> StagePlan:
+        return self._pick(self.preset.finetune_ce, self.preset.at_runs)
 
-    def _select_il(self) -> Path:
+    def _select_il(self) -> StagePlan:
         p, r = self.preset, self.root
         if p.pick_episodes:  # IA's own pick first: a tie keeps it
-            return self._pick(SELECT_IL, p.finetune_il, ("finetune_il", *p.at_runs))
+            return self._pick(p.finetune_il, ("finetune_il", *p.at_runs))
         config = p.finetune_il
-        return self.stage(
-            SELECT_IL,
+        return StagePlan(
             config,
             lambda out, _: finetune.select_il(
                 config, r / "distill", r / "imitate", r / "finetune_il", r / "finetune_ce", out
             ),
         )
 
-    def _pick(self, name: str, under: finetune.FinetuneConfig, runs: Sequence[str]) -> Path:
-        """Stage ``name``: the best of the fine-tunings ``runs`` on the preset's
-        ``pick_episodes`` episodes under ``under``'s rule, seed and device."""
+    def _pick(self, under: finetune.FinetuneConfig, runs: Sequence[str]) -> StagePlan:
+        """A pick: the best of the fine-tunings ``runs`` on the preset's ``pick_episodes``
+        episodes under ``under``'s rule, seed and device."""
         r = self.root
         config = finetune.PickConfig(
             rule=under.rule,
@@ -366,21 +420,21 @@ class Pipeline:
             device=under.mappo.device,
         )
         imitate_dir = r / "imitate" if under.rule == "il" else None
-        return self.stage(
-            name,
+        return StagePlan(
             config,
             lambda out, _: finetune.pick(
                 config, r / "distill", {run: r / run for run in runs}, out, imitate_dir
             ),
         )
 
-    def _evaluate(self) -> Path:
+    def _evaluate(self) -> StagePlan:
         p = self.preset
-        for pick in PICKS.values():  # another preset's pick, not this one's
-            left = self.root / pick
-            if pick not in p.graph and left.is_dir():
-                with holding(left):
-                    self._restart(left)
+        # another preset's picks, not this one's: Artifacts.in_run would read them
+        leftovers = tuple(
+            self.root / pick
+            for pick in PICKS.values()
+            if pick not in p.graph and (self.root / pick).is_dir()
+        )
         # its record names each artifact by the field it fills: IA's pi_s is "finetune_il"
         fills = {pick: field for field, pick in PICKS.items()}
         upstream = {fills.get(u, u): u for u in p.graph["evaluate"]}
@@ -394,12 +448,11 @@ class Pipeline:
             write(result, out)
 
         config = evaluation_config(p.episodes, p.eval_seed, names)
-        return self.stage("evaluate", config, run, upstream)
+        return StagePlan(config, run, upstream, leftovers)
 
-    def _report(self) -> Path:
+    def _report(self) -> StagePlan:
         config = report_config(self.preset.name, self.preset.seed)
-        return self.stage(
-            "report",
+        return StagePlan(
             config,
             lambda out, _: write_report(self.root, out, config, self.device),
         )

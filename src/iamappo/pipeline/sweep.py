@@ -45,6 +45,7 @@ from iamappo.common.files import write_atomic
 from iamappo.common.lock import hold
 from iamappo.evaluation.aggregate import INSTALL, REPS, SWEEP_FILE, aggregate
 from iamappo.pipeline.presets import Preset, preset
+from iamappo.pipeline.reproduce import Pipeline
 
 log = logging.getLogger(__name__)
 
@@ -132,8 +133,6 @@ def _run_stage(root: str, chosen: Preset, stage: str, device: str, *upstream: An
     """A Ray task: one cached stage of one seed's pipeline; True if it ran (not cached)."""
     import ray
     import torch
-
-    from iamappo.pipeline.reproduce import Pipeline
 
     cpus = ray.get_runtime_context().get_assigned_resources().get("CPU", 1.0)
     threads = max(1, int(cpus))
@@ -279,14 +278,21 @@ def _schedule(
     left: dict[tuple[str, int], int] = {}  # stages of each submitted pipeline not yet done
 
     def submit(cell: SweepCell, seed: int) -> None:
+        """Every stage of one pipeline as a task, but those current with all their upstream
+        (:meth:`~iamappo.pipeline.reproduce.Pipeline.current`), which need none."""
         run = root / cell.dir / f"seed-{seed}"
         seeded = plans[cell.name].with_seed(seed)
+        here = Pipeline(run, seeded, progress=False, device=device)
         by_stage: dict[str, Any] = {}
         for stage, upstream in seeded.graph.items():
-            deps = [by_stage[u] for u in upstream]
+            if not any(u in by_stage for u in upstream) and here.current(stage):
+                bar.update(1)
+                continue
+            deps = [by_stage[u] for u in upstream if u in by_stage]
             by_stage[stage] = task.remote(str(run), seeded, stage, device, *deps)
             refs[by_stage[stage]] = (cell.name, seed, stage)
-        left[(cell.name, seed)] = len(by_stage)
+        if by_stage:
+            left[(cell.name, seed)] = len(by_stage)
 
     failed: set[tuple[str, int, str]] = set()
     failures: list[Failure] = []
@@ -301,6 +307,8 @@ def _schedule(
         while queue or refs:
             while queue and len(left) < window:
                 submit(*queue.pop(0))
+            if not refs:  # every pipeline submitted was current
+                continue
             done, _ = ray.wait(list(refs), num_returns=1)
             cell, seed, stage = refs.pop(done[0])
             try:
