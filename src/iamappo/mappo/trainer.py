@@ -282,24 +282,17 @@ class MAPPO:
         # of the update: computed once here, not once per minibatch and epoch
         with torch.no_grad():
             obs_in, state_in = self.actor.prepare(obs), self.critic.prepare(state)
+        batch = (obs_in, action, logp_old, adv, state_in, v_old, target)
         names = ("pg", "v", "kl", "clip") + (() if init_mean is None else ("kl_init",))
         stats: dict[str, list[float]] = {k: [] for k in names}
         for _ in range(c.update_epochs):
             order = torch.randperm(flat, generator=self.minibatch_rng).to(obs.device)
             for start in range(0, flat, size):
                 idx = order[start : start + size]
-                self._minibatch(
-                    obs_in[idx],
-                    action[idx],
-                    logp_old[idx],
-                    adv[idx],
-                    state_in[idx],
-                    v_old[idx],
-                    target[idx],
-                    stats,
-                    None if acts is None else acts[idx],
-                    None if init_mean is None else init_mean[idx],
-                )
+                # x[idx] as index_select: the same rows, several times faster on CPU
+                rows = [x.index_select(0, idx) for x in batch]
+                extra = [None if x is None else x.index_select(0, idx) for x in (acts, init_mean)]
+                self._minibatch(*rows, stats, *extra)
         # input statistics move between iterations only, so the ratio of the first minibatch is 1
         if c.update_obs_norm:
             self.actor.obs_norm.update(self.actor.features(rollout.obs))

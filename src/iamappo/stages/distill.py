@@ -582,7 +582,10 @@ def _epoch(
     total = 0.0
     for start in range(0, n, batch_size):
         idx = order[start : start + batch_size]
-        loss = distillation_loss(student.head(inputs[idx]), target[idx])
+        # index_select: inputs[idx], several times faster on CPU
+        loss = distillation_loss(
+            student.head(inputs.index_select(0, idx)), target.index_select(0, idx)
+        )
         if not torch.isfinite(loss):
             raise TrainingError(f"non-finite distillation loss {loss.item()}: lower lr")
         optimizer.zero_grad(set_to_none=True)

@@ -318,7 +318,8 @@ def train(
             total = torch.zeros((), device=dev)
             for idx in torch.randperm(data_h.shape[0], generator=order).split(config.batch_size):
                 idx = idx.to(dev)
-                loss = torch.nn.functional.mse_loss(pi_f(data_h[idx]), data_z[idx])
+                h_batch, z_batch = data_h.index_select(0, idx), data_z.index_select(0, idx)
+                loss = torch.nn.functional.mse_loss(pi_f(h_batch), z_batch)
                 optim.zero_grad()
                 loss.backward()
                 optim.step()
