@@ -7,6 +7,7 @@ import json
 import multiprocessing
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -119,10 +120,15 @@ def test_current_says_which_stages_would_run_and_writes_nothing(
     assert {p: p.stat().st_mtime_ns for p in root.rglob("*")} == before
     pipeline = Pipeline(root, SMOKE, progress=False)
     (root / SELECT_IL).mkdir()  # another preset's pick, which evaluate empties
+    (root / SELECT_IL / RECORD).write_text("{}")
     assert not pipeline.current("evaluate") and pipeline.current("report")
-    (root / SELECT_IL).rmdir()
+    (root / SELECT_IL / RECORD).unlink()
+    (root / SELECT_IL / LOCK).write_text("")  # emptied: its lock file is all that is left
+    assert pipeline.current("evaluate")
     (root / "distill" / RECORD).unlink()  # no record: it runs, and so does what reads it
     assert not pipeline.current("distill") and not pipeline.current("imitate")
+    with pytest.raises(ConfigError, match="finetune_ce2"):
+        pipeline.current("finetune_ce2")  # not a stage of this preset
 
 
 def test_side_by_side_a_process_starts_for_each_stage_that_runs_and_no_other(
@@ -139,12 +145,15 @@ def test_side_by_side_a_process_starts_for_each_stage_that_runs_and_no_other(
             started.append(args[2])
             return spawn.Process(target=target, args=args)
 
-    monkeypatch.setattr(reproduce.multiprocessing, "get_context", lambda method: Recording())
-    (root / "report" / RECORD).unlink()
+    recording = SimpleNamespace(get_context=lambda method: Recording())
+    monkeypatch.setattr(reproduce, "multiprocessing", recording)
+    (root / "evaluate" / RECORD).unlink()  # evaluate runs, then report, which reads it
     pipeline = Pipeline(root, SMOKE, progress=False, jobs=2)
     pipeline.run()
-    assert started == pipeline.ran == ["report"]
-    assert read_artifact(root / "report").config == read_artifact(smoke_run / "report").config
+    assert started == pipeline.ran == ["evaluate", "report"]
+    assert read_artifact(root / "report").upstream["evaluate"] == (
+        read_artifact(root / "evaluate").identity()
+    )
 
 
 @pytest.mark.slow  # about 60 s: eight spawned stage processes, each importing torch

@@ -44,7 +44,7 @@ from iamappo.common.artifact import RECORD, has_artifact, read_artifact
 from iamappo.common.config import ConfigBase
 from iamappo.common.errors import CheckpointError, ConfigError, ConfigMismatchError, TrainingError
 from iamappo.common.files import write_atomic
-from iamappo.common.lock import clear, holding
+from iamappo.common.lock import LOCK, clear, holding
 from iamappo.common.run import remove_leftovers
 from iamappo.env.config import task_overrides
 from iamappo.evaluation.evaluate import evaluate_methods, evaluation_config, write
@@ -136,16 +136,20 @@ class Pipeline:
     def current(self, name: str) -> bool:
         """True if stage ``name`` of this preset would not run: its record is current and it
         has no leftovers to empty. Reads only (no lock, no write); False where an upstream
-        stage has no record yet."""
+        stage has no record yet, or where reading fails, so that the stage's own run meets the
+        error and reports it. It takes no lock: a stage another process is writing reads as
+        not current (its record is removed first and written last)."""
+        if name not in self.preset.stages:
+            raise ConfigError(f"stage {name!r}: expected one of {list(self.preset.stages)}")
         plan = self._plans()[name]()
         out = self.root / name
-        if plan.leftovers or not has_artifact(out):
-            return False
         try:
+            if plan.leftovers or not has_artifact(out):
+                return False
             ids = self._upstream_ids(name, plan.upstream)
-        except CheckpointError:
+            return self._stale(out, plan.config, ids) is None
+        except (CheckpointError, OSError):
             return False
-        return self._stale(out, plan.config, ids) is None
 
     def _upstream_ids(
         self, name: str, upstream: Sequence[str] | Mapping[str, str] | None
@@ -198,10 +202,10 @@ class Pipeline:
         marks the root with :data:`MARKER` first.
         """
         with holding(self.root):
-            self._mark()
+            self.mark()
             return self._run_stages()
 
-    def _mark(self) -> None:
+    def mark(self) -> None:
         """Write :data:`MARKER` (preset and seed) unless it already says so."""
         document = {
             "format": MARKER_FORMAT,
@@ -225,7 +229,7 @@ class Pipeline:
         current."""
         if name not in self.preset.stages:
             raise ConfigError(f"stage {name!r}: expected one of {list(self.preset.stages)}")
-        self._mark()
+        self.mark()
         before = len(self.ran)
         self._steps()[name]()
         return len(self.ran) > before
@@ -429,11 +433,14 @@ class Pipeline:
 
     def _evaluate(self) -> StagePlan:
         p = self.preset
-        # another preset's picks, not this one's: Artifacts.in_run would read them
+        # another preset's picks, not this one's: Artifacts.in_run would read them (emptied,
+        # a directory keeps its lock file only)
         leftovers = tuple(
             self.root / pick
             for pick in PICKS.values()
-            if pick not in p.graph and (self.root / pick).is_dir()
+            if pick not in p.graph
+            and (self.root / pick).is_dir()
+            and any(entry.name != LOCK for entry in (self.root / pick).iterdir())
         )
         # its record names each artifact by the field it fills: IA's pi_s is "finetune_il"
         fills = {pick: field for field, pick in PICKS.items()}

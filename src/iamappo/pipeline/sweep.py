@@ -267,28 +267,31 @@ def _schedule(
     device: str,
     window: int,
 ) -> tuple[list[tuple[str, int, str]], list[Failure]]:
-    """Submit every stage of a (cell, seed) pipeline with its upstream stages as dependencies,
-    at most ``window`` pipelines at a time, seed by seed (every cell of a seed before the next
-    seed; the next pipeline starts when one finishes, so an interrupted sweep keeps the seeds it
-    finished); wait for all, with one progress bar; return the stages that ran and the
-    failures."""
+    """Submit every stage of a (cell, seed) pipeline that may run, with the submitted ones of
+    its upstream stages as dependencies, at most ``window`` pipelines at a time, seed by seed
+    (every cell of a seed before the next seed; the next pipeline starts when one finishes, so
+    an interrupted sweep keeps the seeds it finished); wait for all, with one progress bar;
+    return the stages that ran and the failures."""
     task = ray.remote(num_cpus=cpus, max_retries=1, retry_exceptions=True)(_run_stage)
     queue = [(cell, seed) for seed in seeds for cell in cells]  # seed by seed
     refs: dict[Any, tuple[str, int, str]] = {}
     left: dict[tuple[str, int], int] = {}  # stages of each submitted pipeline not yet done
 
-    def submit(cell: SweepCell, seed: int) -> None:
+    def submit(cell: SweepCell, seed: int, bar: tqdm) -> None:
         """Every stage of one pipeline as a task, but those current with all their upstream
         (:meth:`~iamappo.pipeline.reproduce.Pipeline.current`), which need none."""
         run = root / cell.dir / f"seed-{seed}"
         seeded = plans[cell.name].with_seed(seed)
         here = Pipeline(run, seeded, progress=False, device=device)
+        here.mark()
         by_stage: dict[str, Any] = {}
+        skipped: set[str] = set()
         for stage, upstream in seeded.graph.items():
             if not any(u in by_stage for u in upstream) and here.current(stage):
+                skipped.add(stage)
                 bar.update(1)
                 continue
-            deps = [by_stage[u] for u in upstream if u in by_stage]
+            deps = [by_stage[u] for u in upstream if u not in skipped]  # graph: upstream first
             by_stage[stage] = task.remote(str(run), seeded, stage, device, *deps)
             refs[by_stage[stage]] = (cell.name, seed, stage)
         if by_stage:
@@ -306,7 +309,7 @@ def _schedule(
     ) as bar:
         while queue or refs:
             while queue and len(left) < window:
-                submit(*queue.pop(0))
+                submit(*queue.pop(0), bar)
             if not refs:  # every pipeline submitted was current
                 continue
             done, _ = ray.wait(list(refs), num_returns=1)
