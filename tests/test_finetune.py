@@ -4,6 +4,7 @@ artifacts."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import pytest
@@ -98,6 +99,21 @@ def test_at_reward_adds_R_at_to_R_per_env() -> None:
     shaped = at_reward("R+R_at+shape", w_at=2.0)(terms).sum(-1)
     assert bool((terms.shape < 0).all())  # random positions: no group is exactly its template
     torch.testing.assert_close(shaped, combined + terms.shape.sum(-1))
+    # +edge: R_a as if the edge (r_T = 8 m) were edge_margin closer, by hand on set radii
+    torch.testing.assert_close(terms.radius, result.final_state.p.norm(dim=-1))
+    radius = torch.tensor([6.4, 7.1, 7.6, 8.3, 9.0, 20.0, 0.0, 7.0]).expand(6, 8)
+    terms = dataclasses.replace(terms, radius=radius)
+    edged = at_reward("R+R_at+shape+edge", 2.0, ENV, edge_margin=1.0)(terms)
+    charged = [0.0, *(-0.3 * math.exp(0.5 * r) for r in (7.1, 7.6, 8.3, 9.0)), -100.0, 0.0, 0.0]
+    expected = at_reward("R+R_at+shape", w_at=2.0)(terms) + torch.tensor(charged)
+    torch.testing.assert_close(edged, expected)
+    wider = at_reward("R+R_at+shape+edge", 2.0, ENV, edge_margin=1.5)(terms) - expected
+    torch.testing.assert_close(wider[:, 0], torch.zeros(6))  # 6.4 m: inside 6.5 still
+    torch.testing.assert_close(wider[:, 7], torch.full((6,), -0.3 * math.exp(3.5)))
+    with pytest.raises(ValueError, match="env_config"):
+        at_reward("R+R_at+shape+edge")
+    with pytest.raises(ConfigError, match="edge_margin"):
+        FinetuneConfig(edge_margin=0.0)
 
 
 def test_finetune_under_il_leaves_pi_f_untouched_and_moves_pi_s(tmp_path: Path) -> None:

@@ -287,6 +287,7 @@ def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> 
         put("rewards.agent", shares)
         put("rewards.finer", _finer(config, p, pattern[b]))
         put("rewards.shape", _shape(config, p, pattern[b]))
+        put("rewards.radius", [math.hypot(x, y) for x, y in p])
         for key, value in zip(
             ("collisions", "disconnections", "out_of_area", "switches"), events, strict=True
         ):

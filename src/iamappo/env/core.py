@@ -122,6 +122,7 @@ class RewardTerms:
     #                      i's group of c on these positions (split readiness, reward R+split)
     shape: torch.Tensor  # [B, N] i's share of -k_f d_HD of its group: R_f without the
     #                      tolerance phi_f, which a point meets in F4 (reward R+shape)
+    radius: torch.Tensor  # [B, N] ||p_i||, i's distance from the target area's centre (m)
 
     def term(self, name: str) -> torch.Tensor:
         """The term ``name`` of :data:`TERMS` for the whole swarm, ``[B]``."""
@@ -531,6 +532,7 @@ def rewards_and_events(
         agent=torch.stack([agent_f, agent_a, agent_e, agent_at], dim=-1),  # TERMS order
         finer=finer,
         shape=agent_shape,
+        radius=radius,
     )
     events = Events(
         collisions=collisions,

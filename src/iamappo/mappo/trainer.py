@@ -128,6 +128,21 @@ def shaped_reward(base: RewardFn) -> RewardFn:
     return reward
 
 
+def edged_reward(base: RewardFn, config: FMAConfig, margin: float) -> RewardFn:
+    """``base`` plus each agent's R_a as if the target area's edge were ``margin`` metres
+    closer to its centre: -k_a exp(alpha ||p_i||), capped at phi_m, for ||p_i|| > r_T -
+    margin. R_a itself charges an agent only once it is out, on the rare steps it is; this
+    charges the steps that lead there (a learner's shaping: evaluation uses R)."""
+    edge = config.target_radius - margin
+
+    def reward(terms: RewardTerms) -> torch.Tensor:
+        near = terms.radius > edge
+        charged = (config.k_a * torch.exp(config.alpha * terms.radius)).clamp(max=config.phi_m)
+        return base(terms) - charged * near
+
+    return reward
+
+
 def attracted_reward(w_at: float = 1.0) -> RewardFn:
     """Each agent's share ``[B, N]`` of R(t) + w_at R_at (eq. vf): the pull of the groups'
     centres together, alternative training's reward (and a teacher's shaping at w_at = 1)."""

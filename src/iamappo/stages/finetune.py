@@ -45,14 +45,21 @@ from iamappo.env.config import FMAConfig
 from iamappo.hierarchy.rollout import RESCORE_SEED, SELECT_SEED, selection_score
 from iamappo.hierarchy.rules import CentralRule, DivisionRule, LearnedRule
 from iamappo.mappo.config import MAPPOConfig
-from iamappo.mappo.trainer import RewardFn, Task, attracted_reward, shaped_reward, term_reward
+from iamappo.mappo.trainer import (
+    RewardFn,
+    Task,
+    attracted_reward,
+    edged_reward,
+    shaped_reward,
+    term_reward,
+)
 from iamappo.mappo.trainer import train as train_mappo
 from iamappo.stages import distill, imitate
 
 STAGE = "finetune"
 RULES = ("ce", "il")
 FROM_AT = ("no", "start", "candidate")
-AT_REWARDS = ("R+R_at", "R_at", "R+R_at+shape")
+AT_REWARDS = ("R+R_at", "R_at", "R+R_at+shape", "R+R_at+shape+edge")
 SELECT_IL = "select_il"
 """The reproduce run's directory of :func:`select_il`'s artifact, IA's pi_s under
 ``from_at="candidate"`` (a stage of its own, after both fine-tunings)."""
@@ -91,9 +98,15 @@ class FinetuneConfig(ConfigBase):
     """``R+R_at``: R(t) + w_at R_at (our default); ``R_at``: the paper's literal AT reward;
     ``R+R_at+shape``: R(t) + w_at R_at plus each agent's share of its group's formation error
     without the tolerance phi_f (:attr:`RewardTerms.shape`), which a group gathered into one
-    point pays where R_f does not (a learner's shaping; evaluation and selection use R)."""
+    point pays where R_f does not (a learner's shaping; evaluation and selection use R);
+    ``R+R_at+shape+edge``: that, plus each agent's R_a as if the area's edge were
+    ``edge_margin`` closer (:func:`~iamappo.mappo.trainer.edged_reward`), which charges the steps
+    that lead out of the area where R_a charges only the rare steps out (a learner's shaping
+    too)."""
     w_at: float = 1.0
-    """Weight of R_at in ``R+R_at`` and ``R+R_at+shape``."""
+    """Weight of R_at in every reward but ``R_at``."""
+    edge_margin: float = 1.0
+    """How much closer (m) the edge of ``R+R_at+shape+edge`` lies; unused by the others."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=_default_mappo)
     """The trainer's hyperparameters (defaults: fine-tuning's, see docs/assumptions.md)."""
     select_every: int = 0
@@ -133,6 +146,7 @@ class FinetuneConfig(ConfigBase):
         self.need(self.rule in RULES, "rule", f"must be one of {list(RULES)}")
         self.need(self.reward in AT_REWARDS, "reward", f"must be one of {list(AT_REWARDS)}")
         self.need(self.w_at >= 0, "w_at", "must be >= 0")
+        self.need(self.edge_margin > 0, "edge_margin", "must be > 0 (m)")
         self.need(self.select_every >= 0, "select_every", "must be >= 0 (0: no selection)")
         self.need(self.select_episodes >= 1, "select_episodes", "must be >= 1")
         self.need(
@@ -161,12 +175,22 @@ class FinetuneConfig(ConfigBase):
         )
 
 
-def at_reward(reward: str, w_at: float = 1.0) -> RewardFn:
+def at_reward(
+    reward: str,
+    w_at: float = 1.0,
+    env_config: FMAConfig | None = None,
+    edge_margin: float = 1.0,
+) -> RewardFn:
     """Each agent's share ``[B, N]`` of the AT reward ``reward`` (one of :data:`AT_REWARDS`):
-    R + w_at R_at, R_at alone, or R + w_at R_at + the shape term."""
+    R + w_at R_at, R_at alone, R + w_at R_at + the shape term, or that + the edge term of
+    ``env_config``'s area ``edge_margin`` closer (``+edge`` needs ``env_config``)."""
     if reward == "R_at":
         return term_reward("R_at")
     attracted = attracted_reward(w_at)
+    if reward == "R+R_at+shape+edge":
+        if env_config is None:
+            raise ValueError(f"reward={reward!r} needs env_config: the area's edge is its")
+        return edged_reward(shaped_reward(attracted), env_config, edge_margin)
     return shaped_reward(attracted) if reward == "R+R_at+shape" else attracted
 
 
@@ -245,7 +269,10 @@ def train(
     learner = train_mappo(
         env_config,
         mappo,
-        Task(division=rule, reward=at_reward(config.reward, config.w_at)),
+        Task(
+            division=rule,
+            reward=at_reward(config.reward, config.w_at, env_config, config.edge_margin),
+        ),
         out,
         run_meta=meta,
         resume=resume,
