@@ -476,6 +476,15 @@ def held_groups(
     return torch.stack([held.sum(-1), (spread * held).sum(-1), collapsed.sum(-1)], -1)
 
 
+def area_penalty(config: FMAConfig, radius: torch.Tensor, edge: float) -> torch.Tensor:
+    """Each agent's R_a-style penalty ``[...]`` at ``radius [...]`` (m from the area's centre):
+    -k_a exp(alpha ||p_i||), capped at phi_m, where ``radius > edge``, else 0. R_a is this at
+    ``edge = r_T``."""
+    return -(config.k_a * torch.exp(config.alpha * radius)).clamp(max=config.phi_m) * (
+        radius > edge
+    )
+
+
 def rewards_and_events(
     config: FMAConfig,
     tables: Tables,
@@ -501,7 +510,7 @@ def rewards_and_events(
     # target area: -k_a exp(alpha ||p_i||) outside r_T, each capped at phi_m
     radius = norm(state.p)
     outside = radius > config.target_radius
-    agent_a = -(config.k_a * torch.exp(config.alpha * radius)).clamp(max=config.phi_m) * outside
+    agent_a = area_penalty(config, radius, config.target_radius)
     # eq. (reward sum): agents within delta_safe of the adversary
     if closest_sq is None:
         closest_sq = square_distance(state.p, state.p_e.unsqueeze(1)).squeeze(-1)

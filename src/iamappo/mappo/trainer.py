@@ -26,7 +26,7 @@ from iamappo.common.errors import ConfigError, TrainingError
 from iamappo.common.networks import Critic, GaussianActor, RunningMeanStd, gaussian_kl
 from iamappo.common.run import Run
 from iamappo.env.config import FMAConfig
-from iamappo.env.core import EVENTS, TERMS, FMAState, RewardTerms, observe
+from iamappo.env.core import EVENTS, TERMS, FMAState, RewardTerms, area_penalty, observe
 from iamappo.env.fma import FMAEnv, Starts
 from iamappo.mappo.config import MAPPOConfig
 from iamappo.mappo.gae import compute_gae
@@ -136,9 +136,7 @@ def edged_reward(base: RewardFn, config: FMAConfig, margin: float) -> RewardFn:
     edge = config.target_radius - margin
 
     def reward(terms: RewardTerms) -> torch.Tensor:
-        near = terms.radius > edge
-        charged = (config.k_a * torch.exp(config.alpha * terms.radius)).clamp(max=config.phi_m)
-        return base(terms) - charged * near
+        return base(terms) + area_penalty(config, terms.radius, edge)
 
     return reward
 

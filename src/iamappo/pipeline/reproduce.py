@@ -296,11 +296,13 @@ class Pipeline:
         results = context.Queue()
         todo, finished, graph = list(self.preset.stages), set(), self.preset.graph
         running: dict[str, multiprocessing.process.BaseProcess] = {}
+        stale: set[str] = set()  # found not current: so until it runs
         previous = signal.signal(signal.SIGTERM, _interrupt)  # so that `finally` stops them
         try:
             while todo or running:
                 ready = [s for s in todo if finished.issuperset(graph[s])]
-                cached = [s for s in ready if self.current(s)]
+                cached = [s for s in ready if s not in stale and self.current(s)]
+                stale.update(s for s in ready if s not in cached)
                 for name in cached:
                     todo.remove(name)
                     finished.add(name)
