@@ -456,11 +456,10 @@ def test_only_the_paper_preset_opens_points_and_lets_ia_keep_ats_pi_s() -> None:
     # fine-tuning and AT's pi_s", "replay memory B"): adopted together for the paper preset,
     # not at the quick budget
     paper, quick = PRESETS["paper"], PRESETS["quick"]
-    assert paper.finetune_il.reward == "R+R_at+shape" and paper.finetune_il.mappo.actor_id
-    # and AT's charges the steps near the area's edge (docs/assumptions.md, "an edge closer")
-    assert paper.finetune_ce.reward == "R+R_at+shape+edge" and paper.finetune_ce.edge_margin == 1
-    same = paper.finetune_il.replace(rule="ce", from_at="no", reward="R+R_at+shape+edge")
-    assert same == paper.finetune_ce
+    # both charge the steps near the area's edge (docs/assumptions.md, "an edge closer")
+    assert paper.finetune_il.reward == "R+R_at+shape+edge" and paper.finetune_il.mappo.actor_id
+    assert paper.finetune_ce.edge_margin == 1
+    assert paper.finetune_il.replace(rule="ce", from_at="no") == paper.finetune_ce
     assert paper.finetune_il.from_at == "candidate" and paper.distill.collect == "central"
     assert "select_il" in paper.stages and "select_il" not in quick.stages
     # IA's pick on 1,024 episodes; one AT fine-tuning (a second does not fit the paper's 30

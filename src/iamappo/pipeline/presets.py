@@ -278,7 +278,7 @@ def _preset(
     open_points: bool = False,
     ia_takes_at: str = "no",
     pick_episodes: int = 0,
-    at_edge: bool = False,
+    edge: bool = False,
 ) -> Preset:
     tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
     finetune = {"mappo": tuned, "select_every": SELECT_EVERY, "select_episodes": SELECT_EPISODES}
@@ -286,6 +286,9 @@ def _preset(
     # identity to pi_s (docs/assumptions.md, "opening a point in fine-tuning")
     opening = {"reward": "R+R_at+shape", "mappo": tuned.replace(actor_id=True)}
     finetune = finetune | opening if open_points else finetune
+    # edge: both fine-tunings also charge the steps near the area's edge (docs/assumptions.md,
+    # "an edge closer in fine-tuning")
+    finetune = finetune | {"reward": "R+R_at+shape+edge"} if edge else finetune
     return Preset(
         name=name,
         teacher8=TeacherConfig(
@@ -299,11 +302,7 @@ def _preset(
         teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4, starts="scripted"),
         distill=distill,
         imitate=imitate,
-        # at_edge: AT's fine-tuning also charges the steps near the area's edge
-        # (docs/assumptions.md, "an edge closer in AT's fine-tuning")
-        finetune_ce=FinetuneConfig(rule="ce", **finetune).replace(
-            **({"reward": "R+R_at+shape+edge"} if at_edge else {})
-        ),
+        finetune_ce=FinetuneConfig(rule="ce", **finetune),
         # ia_takes_at: what IA's fine-tuning takes from AT's pi_s (docs/assumptions.md, "IA's
         # fine-tuning and AT's pi_s")
         finetune_il=FinetuneConfig(rule="il", from_at=ia_takes_at, **finetune),
@@ -405,7 +404,7 @@ PRESETS: dict[str, Preset] = {
         # pick_episodes: IA's pi_s, its own or AT's, picked on 1,024 more episodes
         # (docs/assumptions.md, "every pick on 1,024 episodes")
         pick_episodes=1024,
-        at_edge=True,
+        edge=True,
     ),
     "quick": _preset(
         "quick",
