@@ -409,8 +409,10 @@ PRESETS: dict[str, Preset] = {
     "quick": _preset(
         "quick",
         env=_TASK,
-        teacher8=MAPPOConfig(total_env_steps=450_000, inputs="relative"),
-        teacher4=MAPPOConfig(total_env_steps=450_000),
+        # the teachers' updates in 5 passes over each rollout, not 10: 0.6 of the time, so
+        # that the preset fits 10 minutes (docs/assumptions.md, "presets")
+        teacher8=MAPPOConfig(total_env_steps=450_000, inputs="relative", update_epochs=5),
+        teacher4=MAPPOConfig(total_env_steps=450_000, update_epochs=5),
         distill=DistillConfig(
             episodes_per_teacher=96,
             capacity=115_200,
@@ -425,7 +427,7 @@ PRESETS: dict[str, Preset] = {
         # mean action")
         finetune_mappo={"total_env_steps": 200_000, "init_log_std": math.log(0.3)},
         episodes=300,
-        seconds=_seconds(143, 171, 64, 22, 74, 80, 31, 18, select_il=5),
+        seconds=_seconds(86, 103, 64, 22, 74, 80, 31, 18, select_il=5),
     ),
     "smoke": _preset(
         "smoke",
