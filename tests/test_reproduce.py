@@ -5,7 +5,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -33,6 +36,7 @@ from iamappo.pipeline.presets import (
     alone,
     stage_threads,
     upstream_of,
+    usable_cpus,
 )
 from iamappo.pipeline.reproduce import MARKER, Pipeline
 from iamappo.stages import finetune, teacher
@@ -344,6 +348,18 @@ def test_a_stage_nothing_can_run_beside_takes_every_cpu() -> None:
     assert [stage_threads(name, 2, 2) for name in STAGES] == [2, 2, 2, 1, 1, 1, 2, 2]
     assert stage_threads("finetune_ce", 16, 3) == 5 and stage_threads("teacher8", 16, 3) == 16
     assert stage_threads("imitate", 1, 2) == 1
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this OS")
+def test_the_cpus_a_run_sizes_its_threads_by_are_its_own_not_the_machines() -> None:
+    # a process limited to one CPU (taskset, a container's CPU set) counts one
+    code = (
+        "import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
+        "from iamappo.pipeline.presets import usable_cpus; print(usable_cpus())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "1"
+    assert usable_cpus() == len(os.sched_getaffinity(0))
 
 
 def test_a_second_at_fine_tuning_runs_beside_the_others_and_both_picks_read_it(

@@ -41,7 +41,7 @@ def ray_processes() -> set[int]:
     return {int(pid) for pid, args in rows if "raylet" in args or "gcs_server" in args}
 
 
-BEFORE = ray_processes()
+BEFORE = ray_processes()  # sound under pytest-xdist: --dist loadfile, and no other file starts Ray
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Mapping
 from typing import Any
 
@@ -364,6 +365,15 @@ def alone(name: str, graph: Mapping[str, tuple[str, ...]] = UPSTREAM) -> bool:
     the others share them."""
     before = upstream_of(name, graph)
     return all(s in before or name in upstream_of(s, graph) for s in graph if s != name)
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on: its affinity where the OS keeps one (Linux), else
+    every CPU. A pipeline's stages and a local sweep's Ray instance are sized by it, so that a
+    run under ``taskset`` or a container's CPU set does not put more threads on its cores."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 def stage_threads(

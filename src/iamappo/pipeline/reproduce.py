@@ -29,7 +29,6 @@ import dataclasses
 import json
 import logging
 import multiprocessing
-import os
 import queue
 import signal
 import traceback
@@ -50,7 +49,14 @@ from iamappo.env.config import task_overrides
 from iamappo.evaluation.evaluate import evaluate_methods, evaluation_config, write
 from iamappo.evaluation.methods import METHODS, Artifacts
 from iamappo.evaluation.report import report_config, write_report
-from iamappo.pipeline.presets import SELECT_CE, SELECT_IL, Preset, preset, stage_threads
+from iamappo.pipeline.presets import (
+    SELECT_CE,
+    SELECT_IL,
+    Preset,
+    preset,
+    stage_threads,
+    usable_cpus,
+)
 from iamappo.stages import distill, finetune, imitate, teacher
 from iamappo.stages.finetune import PICKS
 
@@ -292,7 +298,7 @@ class Pipeline:
         (:func:`~iamappo.pipeline.presets.stage_threads`); a current stage is passed over
         without a process. The first failure stops the others and is raised here."""
         context = multiprocessing.get_context("spawn")
-        cpus = len(os.sched_getaffinity(0))
+        cpus = usable_cpus()
         results = context.Queue()
         todo, finished, graph = list(self.preset.stages), set(), self.preset.graph
         running: dict[str, multiprocessing.process.BaseProcess] = {}

@@ -44,7 +44,7 @@ from iamappo.common.errors import ConfigError
 from iamappo.common.files import write_atomic
 from iamappo.common.lock import hold
 from iamappo.evaluation.aggregate import INSTALL, REPS, SWEEP_FILE, aggregate
-from iamappo.pipeline.presets import Preset, preset
+from iamappo.pipeline.presets import Preset, preset, usable_cpus
 from iamappo.pipeline.reproduce import Pipeline
 
 log = logging.getLogger(__name__)
@@ -207,7 +207,7 @@ def sweep(
     if local:
         ray.init(
             address="local",  # a new instance, never a cluster that happens to run here
-            num_cpus=os.cpu_count(),
+            num_cpus=usable_cpus(),  # this process's CPUs, not the machine's
             include_dashboard=False,
             log_to_driver=False,
             configure_logging=False,
