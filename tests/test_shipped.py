@@ -55,7 +55,7 @@ def test_the_shipped_numbers_are_what_the_shipped_policies_score() -> None:
     # bit for bit on the machine kind that made them; on another CPU the floating point differs
     # in the last digits and some of the 600 episodes go another way (docs/training.md), so the
     # numbers must agree within half their 95 % CI: another policy or other episodes are far
-    # outside it (IL against IA: 363 against a half-CI of 43)
+    # outside it (IL against IA: 147 against a half-CI of 5.4)
     for name in ("CE", "IA"):
         got, want = result["methods"][name], shipped["methods"][name]
         half_ci = 0.5 * want["R_per_episode_ci95"]
