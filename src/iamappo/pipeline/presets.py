@@ -419,8 +419,8 @@ PRESETS: dict[str, Preset] = {
     "quick": _preset(
         "quick",
         env=_TASK,
-        # the teachers' updates in 5 passes over each rollout, not 10: 0.6 of the time, so
-        # that the preset fits 10 minutes (docs/assumptions.md, "presets")
+        # the teachers' updates in 5 passes over each rollout, not 10: about 0.7 of the time
+        # (docs/assumptions.md, "presets")
         teacher8=MAPPOConfig(total_env_steps=450_000, inputs="relative", update_epochs=5),
         teacher4=MAPPOConfig(total_env_steps=450_000, update_epochs=5),
         distill=DistillConfig(
