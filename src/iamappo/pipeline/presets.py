@@ -280,9 +280,10 @@ def _preset(
     ia_takes_at: str = "no",
     pick_episodes: int = 0,
     edge: bool = False,
+    select_episodes: int = SELECT_EPISODES,
 ) -> Preset:
     tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
-    finetune = {"mappo": tuned, "select_every": SELECT_EVERY, "select_episodes": SELECT_EPISODES}
+    finetune = {"mappo": tuned, "select_every": SELECT_EVERY, "select_episodes": select_episodes}
     # open_points: both fine-tunings add the shape term to their reward and each agent's own
     # identity to pi_s (docs/assumptions.md, "opening a point in fine-tuning")
     opening = {"reward": "R+R_at+shape", "mappo": tuned.replace(actor_id=True)}
@@ -419,25 +420,27 @@ PRESETS: dict[str, Preset] = {
     "quick": _preset(
         "quick",
         env=_TASK,
-        # the teachers' updates in 5 passes over each rollout, not 10: about 0.7 of the time
+        # the teachers' updates in 5 passes over each rollout, not 10: about 0.7 of the time;
+        # the F4 teacher at 300k env-steps, where its training return levels off
         # (docs/assumptions.md, "presets")
         teacher8=MAPPOConfig(total_env_steps=450_000, inputs="relative", update_epochs=5),
-        teacher4=MAPPOConfig(total_env_steps=450_000, update_epochs=5),
+        teacher4=MAPPOConfig(total_env_steps=300_000, update_epochs=5),
         distill=DistillConfig(
             episodes_per_teacher=96,
             capacity=115_200,
-            epochs=30,
+            epochs=25,
             dagger_rounds=1,
             dagger_episodes=16,
             inputs="relative",
         ),
         imitate=ImitateConfig(episodes=128, epochs=20, dagger_rounds=2, dagger_episodes=32),
-        # a std of 0.3, not fine-tuning's 0.1: in 200k env-steps it repairs a student that
+        # a std of 0.3, not fine-tuning's 0.1: in 130k env-steps it repairs a student that
         # leaves the area, which 0.1 does not (docs/assumptions.md, "exploration, judged by the
-        # mean action")
-        finetune_mappo={"total_env_steps": 200_000, "init_log_std": math.log(0.3)},
-        episodes=300,
-        seconds=_seconds(86, 103, 64, 22, 74, 80, 31, 18, select_il=5),
+        # mean action"); each iterate scored on 128 episodes, not 256
+        finetune_mappo={"total_env_steps": 130_000, "init_log_std": math.log(0.3)},
+        episodes=200,
+        seconds=_seconds(57, 103, 58, 22, 45, 48, 21, 18, select_il=5),
+        select_episodes=128,
     ),
     "smoke": _preset(
         "smoke",
