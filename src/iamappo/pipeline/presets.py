@@ -28,7 +28,7 @@ the mean action (FinetuneConfig.select_every; docs/assumptions.md, "Alternative 
 SELECT_EPISODES = 256
 """Episodes of each of those scores (FinetuneConfig.select_episodes). Against 64, the same
 training kept a better iterate on 3 of 5 seeds and a worse one on 1, for AT and for IA alike
-(docs/results.md, "Selection on 256 episodes")."""
+(docs/results.md, "Selection on 256 episodes"). ``quick`` scores on 128, for time."""
 
 EVAL_SEED = 12345
 """Evaluation episodes use seed 12345 + the run's seed: never a training seed."""
@@ -434,13 +434,13 @@ PRESETS: dict[str, Preset] = {
             inputs="relative",
         ),
         imitate=ImitateConfig(episodes=128, epochs=20, dagger_rounds=2, dagger_episodes=32),
-        # a std of 0.3, not fine-tuning's 0.1: in 130k env-steps it repairs a student that
-        # leaves the area, which 0.1 does not (docs/assumptions.md, "exploration, judged by the
+        # a std of 0.3, not fine-tuning's 0.1: at 200k env-steps it repaired a student that
+        # leaves the area, which 0.1 did not (docs/assumptions.md, "exploration, judged by the
         # mean action"); each iterate scored on 128 episodes, not 256
         finetune_mappo={"total_env_steps": 130_000, "init_log_std": math.log(0.3)},
+        select_episodes=128,
         episodes=200,
         seconds=_seconds(57, 103, 58, 22, 45, 48, 21, 18, select_il=5),
-        select_episodes=128,
     ),
     "smoke": _preset(
         "smoke",
