@@ -10,7 +10,6 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -38,6 +37,7 @@ from iamappo.pipeline.presets import (
     upstream_of,
     usable_cpus,
 )
+from iamappo.pipeline.processes import stage_context
 from iamappo.pipeline.reproduce import MARKER, Pipeline
 from iamappo.stages import finetune, teacher
 
@@ -139,18 +139,17 @@ def test_side_by_side_a_process_starts_for_each_stage_that_runs_and_no_other(
     smoke_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     root = copy(smoke_run, tmp_path)
-    spawn, started = multiprocessing.get_context("spawn"), []
+    context, started = stage_context(), []
 
-    class Recording:  # the spawn context, noting which stage each process is for
+    class Recording:  # the stages' context, noting which stage each process is for
         def Queue(self) -> Any:
-            return spawn.Queue()
+            return context.Queue()
 
         def Process(self, target: Any, args: tuple) -> Any:
             started.append(args[2])
-            return spawn.Process(target=target, args=args)
+            return context.Process(target=target, args=args)
 
-    recording = SimpleNamespace(get_context=lambda method: Recording())
-    monkeypatch.setattr(reproduce, "multiprocessing", recording)
+    monkeypatch.setattr(reproduce, "stage_context", Recording)
     (root / "evaluate" / RECORD).unlink()  # evaluate runs, then report, which reads it
     pipeline = Pipeline(root, SMOKE, progress=False, jobs=2)
     pipeline.run()
@@ -160,7 +159,28 @@ def test_side_by_side_a_process_starts_for_each_stage_that_runs_and_no_other(
     )
 
 
-@pytest.mark.slow  # about 60 s: eight spawned stage processes, each importing torch
+@pytest.mark.skipif(
+    "forkserver" not in multiprocessing.get_all_start_methods(), reason="no fork server here"
+)
+def test_a_stage_forked_from_the_server_makes_what_a_spawned_process_makes(
+    tmp_path: Path,
+) -> None:
+    context = stage_context()
+    assert context.get_start_method() == "forkserver"
+    torch.rand(10)  # this process has drawn: the stage must not depend on that either
+    made = {}
+    for start in (context, multiprocessing.get_context("spawn")):
+        root, results = tmp_path / start.get_start_method(), start.Queue()
+        args = (str(root), SMOKE, "teacher4", "cpu", 1, results)
+        process = start.Process(target=reproduce._stage_process, args=args)
+        process.start()
+        assert results.get(timeout=300)[:3] == ("teacher4", True, None)
+        process.join()
+        made[start.get_start_method()] = (root / "teacher4" / WEIGHTS).read_bytes()
+    assert made["forkserver"] == made["spawn"]
+
+
+@pytest.mark.slow  # about 60 s: eight stage processes
 def test_stages_side_by_side_make_the_run_that_one_by_one_would(
     smoke_run: Path, tmp_path: Path
 ) -> None:

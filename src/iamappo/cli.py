@@ -236,6 +236,10 @@ def _finetune(args: argparse.Namespace) -> None:
 
 
 def _reproduce(args: argparse.Namespace) -> None:
+    if args.jobs > 1:  # its imports then run beside this process's own
+        from iamappo.pipeline.processes import start_stage_server
+
+        start_stage_server()
     from iamappo.pipeline.presets import preset
     from iamappo.pipeline.reproduce import reproduce
 

@@ -57,6 +57,7 @@ from iamappo.pipeline.presets import (
     stage_threads,
     usable_cpus,
 )
+from iamappo.pipeline.processes import stage_context
 from iamappo.stages import distill, finetune, imitate, teacher
 from iamappo.stages.finetune import PICKS
 
@@ -297,7 +298,7 @@ class Pipeline:
         torch threads (at least one), or every CPU where nothing can run beside it
         (:func:`~iamappo.pipeline.presets.stage_threads`); a current stage is passed over
         without a process. The first failure stops the others and is raised here."""
-        context = multiprocessing.get_context("spawn")
+        context = stage_context()
         cpus = usable_cpus()
         results = context.Queue()
         todo, finished, graph = list(self.preset.stages), set(), self.preset.graph
