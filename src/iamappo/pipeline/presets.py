@@ -21,6 +21,13 @@ ONE_THREAD = 1.2
 """Training on one torch thread is this much slower than on two (env-steps per second at the
 paper's batch, 2,170 against 2,600 on the 2-core machine; docs/benchmarks.md)."""
 
+ETA_CPUS = 2
+"""The cores of :meth:`Preset.eta_minutes`: the machine the presets' ``seconds`` were timed on."""
+
+SHARED_CORES = 0.94
+"""Three one-thread trainings on two cores make this much of the env-steps per second that two
+make (the training benchmark, 2026-12-24: 3,447 against 3,669; docs/benchmarks.md)."""
+
 SELECT_EVERY = 20
 """The presets' fine-tuning keeps the best of pi_s, every 20th iterate and the last, scored on
 the mean action (FinetuneConfig.select_every; docs/assumptions.md, "Alternative training")."""
@@ -234,22 +241,28 @@ class Preset:
         return tuple(self.graph)
 
     def eta_minutes(self, jobs: int = 1) -> float:
-        """The preset's rough wall time in minutes on 2 CPU cores, its stages one after the
-        other (``jobs=1``) or side by side as :class:`~iamappo.pipeline.reproduce.Pipeline`
-        runs them: up to ``jobs`` at once, each started in order as soon as its upstream
-        stages have finished, each that shares the CPUs :data:`ONE_THREAD` times slower on its
-        one core (a stage that runs :func:`alone` has both)."""
+        """The preset's rough wall time in minutes on :data:`ETA_CPUS` CPU cores, its stages
+        one after the other (``jobs=1``) or side by side as
+        :class:`~iamappo.pipeline.reproduce.Pipeline` runs them: up to ``jobs`` at once, each
+        started in order as soon as its upstream stages have finished, each that shares the
+        CPUs :data:`ONE_THREAD` times slower on its one core (a stage that runs :func:`alone`
+        has them all); more stages than cores share the cores, each at ``cores / stages`` of
+        its speed times :data:`SHARED_CORES`."""
         graph = self.graph
         if jobs == 1:
             return math.fsum(self.stage_seconds(name) for name in graph) / 60
-        todo, running, done, now = list(graph), {}, set(), 0.0
-        while todo or running:
-            for name in [s for s in todo if done.issuperset(graph[s])][: jobs - len(running)]:
+        todo, left, done, now = list(graph), {}, set(), 0.0  # left: seconds at full speed
+        while todo or left:
+            for name in [s for s in todo if done.issuperset(graph[s])][: jobs - len(left)]:
                 own = 1.0 if alone(name, graph) else ONE_THREAD
-                running[name] = now + self.stage_seconds(name) * own
+                left[name] = self.stage_seconds(name) * own
                 todo.remove(name)
-            name = min(running, key=running.__getitem__)
-            now = running.pop(name)
+            crowded = len(left) > ETA_CPUS
+            speed = ETA_CPUS / len(left) * SHARED_CORES if crowded else 1.0
+            name = min(left, key=left.__getitem__)
+            took = left[name] / speed
+            now += took
+            left = {s: rest - took * speed for s, rest in left.items() if s != name}
             done.add(name)
         return now / 60
 
