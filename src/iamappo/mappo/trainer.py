@@ -117,13 +117,13 @@ def split_ready_reward(terms: RewardTerms) -> torch.Tensor:
     return terms.paper_share() + terms.finer
 
 
-def shaped_reward(base: RewardFn) -> RewardFn:
-    """``base`` plus :attr:`RewardTerms.shape`, each agent's share of its group's formation
-    error without the tolerance phi_f: a group collapsed to a point pays its template's
-    circumradius, where R_f charges it 0.15 m in F8 and nothing in F4."""
+def shaped_reward(base: RewardFn, weight: float = 1.0) -> RewardFn:
+    """``base`` plus ``weight`` x :attr:`RewardTerms.shape`, each agent's share of its group's
+    formation error without the tolerance phi_f: a group collapsed to a point pays its
+    template's circumradius, where R_f charges it 0.15 m in F8 and nothing in F4."""
 
     def reward(terms: RewardTerms) -> torch.Tensor:
-        return base(terms) + terms.shape
+        return base(terms) + weight * terms.shape
 
     return reward
 

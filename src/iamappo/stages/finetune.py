@@ -107,6 +107,8 @@ class FinetuneConfig(ConfigBase):
     """Weight of R_at in every reward but ``R_at``."""
     edge_margin: float = 1.0
     """How much closer (m) the edge of ``R+R_at+shape+edge`` lies; unused by the others."""
+    shape_weight: float = 1.0
+    """Weight of the shape term in the rewards with ``shape``; unused by the others."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=_default_mappo)
     """The trainer's hyperparameters (defaults: fine-tuning's, see docs/assumptions.md)."""
     select_every: int = 0
@@ -147,6 +149,7 @@ class FinetuneConfig(ConfigBase):
         self.need(self.reward in AT_REWARDS, "reward", f"must be one of {list(AT_REWARDS)}")
         self.need(self.w_at >= 0, "w_at", "must be >= 0")
         self.need(self.edge_margin > 0, "edge_margin", "must be > 0 (m)")
+        self.need(self.shape_weight > 0, "shape_weight", "must be > 0")
         self.need(self.select_every >= 0, "select_every", "must be >= 0 (0: no selection)")
         self.need(self.select_episodes >= 1, "select_episodes", "must be >= 1")
         self.need(
@@ -180,18 +183,20 @@ def at_reward(
     w_at: float = 1.0,
     env_config: FMAConfig | None = None,
     edge_margin: float = 1.0,
+    shape_weight: float = 1.0,
 ) -> RewardFn:
     """Each agent's share ``[B, N]`` of the AT reward ``reward`` (one of :data:`AT_REWARDS`):
-    R + w_at R_at, R_at alone, R + w_at R_at + the shape term, or that + the edge term of
-    ``env_config``'s area ``edge_margin`` closer (``+edge`` needs ``env_config``)."""
+    R + w_at R_at, R_at alone, R + w_at R_at + ``shape_weight`` x the shape term, or that + the
+    edge term of ``env_config``'s area ``edge_margin`` closer (``+edge`` needs
+    ``env_config``)."""
     if reward == "R_at":
         return term_reward("R_at")
     attracted = attracted_reward(w_at)
     if reward == "R+R_at+shape+edge":
         if env_config is None:
             raise ValueError(f"reward={reward!r} needs env_config: the area's edge is its")
-        return edged_reward(shaped_reward(attracted), env_config, edge_margin)
-    return shaped_reward(attracted) if reward == "R+R_at+shape" else attracted
+        return edged_reward(shaped_reward(attracted, shape_weight), env_config, edge_margin)
+    return shaped_reward(attracted, shape_weight) if reward == "R+R_at+shape" else attracted
 
 
 def frozen_rule(
@@ -271,7 +276,9 @@ def train(
         mappo,
         Task(
             division=rule,
-            reward=at_reward(config.reward, config.w_at, env_config, config.edge_margin),
+            reward=at_reward(
+                config.reward, config.w_at, env_config, config.edge_margin, config.shape_weight
+            ),
         ),
         out,
         run_meta=meta,
