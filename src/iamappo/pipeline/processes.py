@@ -7,8 +7,10 @@ import multiprocessing
 import multiprocessing.context
 import multiprocessing.forkserver
 
-PRELOAD = ("iamappo.pipeline.reproduce",)
-"""What the stage processes' fork server imports once: torch and every stage."""
+PRELOAD = ("iamappo.pipeline.reproduce", "torch._dynamo", "torch.utils.tensorboard")
+"""What the stage processes' fork server imports once: torch and every stage, and what torch
+imports only when a stage first needs it: ``torch._dynamo``, on the first optimiser's
+construction (3-4 s), and TensorBoard's writer."""
 
 
 def stage_context() -> multiprocessing.context.BaseContext:
