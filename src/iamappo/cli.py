@@ -240,13 +240,13 @@ def _reproduce(args: argparse.Namespace) -> None:
         from iamappo.pipeline.processes import start_stage_server
 
         start_stage_server()
-    from iamappo.pipeline.presets import preset
+    from iamappo.pipeline.presets import ETA_CPUS, preset
     from iamappo.pipeline.reproduce import reproduce
 
     out = args.out or f"runs/{args.preset}" + (f"-seed{args.seed}" if args.seed else "")
     eta = preset(args.preset).eta_minutes(args.jobs)
     took = f"{eta:.0f} min" if eta >= 2 else f"{eta * 60:.0f} s"
-    print(f"preset {args.preset}: about {took} on 2 CPU cores, into {out}")
+    print(f"preset {args.preset}: about {took} on {ETA_CPUS} CPU cores, into {out}")
     report = reproduce(
         out, args.preset, seed=args.seed, device=args.device, task=args.task, jobs=args.jobs
     )

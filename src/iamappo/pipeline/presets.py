@@ -247,7 +247,7 @@ class Preset:
         started in order as soon as its upstream stages have finished, each that shares the
         CPUs :data:`ONE_THREAD` times slower on its one core (a stage that runs :func:`alone`
         has them all); more stages than cores share the cores, each at ``cores / stages`` of
-        its speed times :data:`SHARED_CORES`."""
+        its speed times :data:`SHARED_CORES` (measured for three stages on two cores)."""
         graph = self.graph
         if jobs == 1:
             return math.fsum(self.stage_seconds(name) for name in graph) / 60

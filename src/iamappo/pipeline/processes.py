@@ -10,17 +10,18 @@ import multiprocessing.forkserver
 PRELOAD = ("iamappo.pipeline.reproduce", "torch._dynamo", "torch.utils.tensorboard")
 """What the stage processes' fork server imports once: torch and every stage, and what torch
 imports only when a stage first needs it: ``torch._dynamo``, on the first optimiser's
-construction (3-4 s), and TensorBoard's writer."""
+construction (about 4 s), and TensorBoard's writer."""
 
 
 def stage_context() -> multiprocessing.context.BaseContext:
-    """How :meth:`~iamappo.pipeline.reproduce.Pipeline` starts a stage's process side by side:
+    """How :class:`~iamappo.pipeline.reproduce.Pipeline` starts a stage's process side by side:
     forked from a server that has imported :data:`PRELOAD` once, where the OS has one (Linux,
-    macOS), so that each stage starts in a fresh process without importing torch again (about
-    6 s a stage on a 2-core VM; docs/benchmarks.md); spawned, importing everything, where not
-    (Windows). The server runs no torch operation; a forked stage differs from a spawned one
-    only in torch's global random state, which every stage seeds before it draws (tested: a
-    stage makes the same weights either way)."""
+    where it is tested, and macOS), so that each stage starts in a fresh process without
+    importing torch again (about 7 s a stage on a 2-core VM; docs/benchmarks.md); spawned,
+    importing everything, where not (Windows). The server only imports and draws nothing, and
+    every stage seeds torch before it draws (tested: a stage makes the same weights either
+    way). The stages get the environment the server started with: set ``os.environ`` before
+    the first stage (or :func:`start_stage_server`), not after."""
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     context = multiprocessing.get_context("forkserver")
