@@ -410,8 +410,8 @@ def test_a_second_at_fine_tuning_runs_beside_the_others_and_both_picks_read_it(
     assert two.eta_minutes(jobs=2) == pytest.approx(23.2 / 60)
     # on three slots of two cores, three stages at 2/3 of their speed x SHARED_CORES: imitate
     # (1.2 s) beside both AT runs, which have 1.2 s left and 3.6 left when it ends; finetune_il
-    # (2.4) beside them until finetune_ce ends; then finetune_il's 1.2 s and finetune_ce2's
-    # 1.2 left at full speed, one after the other as finetune_il ends first; both picks 1.2
+    # (2.4) beside them until finetune_ce ends; then finetune_il's last 1.2 s beside
+    # finetune_ce2 at full speed, finetune_ce2's last 1.2 s alone; both picks 1.2
     shared = 2 / 3 * SHARED_CORES
     assert two.eta_minutes(jobs=3) == pytest.approx((6 + 2 * 1.2 / shared + 3 * 1.2 + 10) / 60)
     assert two.eta_minutes(jobs=1) == pytest.approx((SMOKE.eta_minutes() * 60 + 4 + 1 + 1) / 60)
