@@ -175,6 +175,7 @@ def test_the_new_spellings_warn_about_nothing(capsys) -> None:
         (["evaluate"], "--run --pretrained"),
         (["evaluate", "--run", "r", "--pretrained"], "not allowed with"),
         (["evaluate", "--pretrained", "--episodes", "1"], "integer >= 2"),
+        (["evaluate", "--pretrained", "--workers", "0"], "'0': expected an integer >= 1"),
         (["finetune", "--out", "o"], "required: --rule, --distill"),
         (["evaluate-teacher"], "required: --run"),
         (["distill", "--out", "o", "--teachers", "a", "b", "epochs=2"], "looks like an override"),
@@ -392,12 +393,11 @@ def test_evaluate_of_a_run_without_fine_tuning_skips_only_at_and_ia(
     for stage in ("distill", "imitate"):
         shutil.copytree(smoke[0] / stage, partial / stage)
     out = tmp_path / "ev"
-    rc, printed, _ = run(
-        ["evaluate", "--run", str(partial), "--episodes", "2", "--out", str(out)], capsys
-    )
+    argv = ["evaluate", "--run", str(partial), "--episodes", "2", "--workers", "2"]
+    rc, printed, _ = run([*argv, "--out", str(out)], capsys)
     assert rc == 0
     doc = json.loads((out / "metrics.json").read_text())
-    assert set(doc["methods"]) == set(METHODS) - {"AT", "IA"}
+    assert list(doc["methods"]) == [name for name in METHODS if name not in ("AT", "IA")]
     assert doc["artifacts"]["finetune_ce"] is None and doc["artifacts"]["imitate"] is not None
     for name, stage in (("AT", "finetune_ce"), ("IA", "finetune_il")):
         assert f"skipped {name}: method {name} needs the {stage} artifact" in printed
@@ -479,6 +479,7 @@ def one_line(rc: int, out: str, err: str) -> str:
     [
         (["comm", "--episodes", "0"], "integer >= 1"),
         (["evaluate", "--pretrained", "--episodes", "1"], "integer >= 2"),
+        (["evaluate", "--pretrained", "--workers", "0"], "'0': expected an integer >= 1"),
         (["evaluate", "--pretrained", "--methods", "XYZ"], "unknown method 'XYZ'"),
         (["distill", "--teachers", "a", "b", "--out", "o", "--episodes", "-1"], "integer >= 0"),
         (["imitate", "--distill", "d", "--out", "o", "--episodes", "-1"], "integer >= 0"),

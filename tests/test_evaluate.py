@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import json
 import math
+import os
 import re
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -38,6 +42,7 @@ from iamappo.evaluation.report import communication_markdown
 from iamappo.hierarchy import comm
 from iamappo.hierarchy.rollout import rollout
 from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim
+from iamappo.pipeline.processes import worker_context
 
 ENV = FMAConfig(episode_length=10)
 E = 8
@@ -100,6 +105,111 @@ def test_a_method_alone_gives_what_it_gave_among_others(artifacts: Artifacts, ev
     alone = evaluate_methods(artifacts, ["ce"], episodes=E, seed=7).methods["CE"]
     assert torch.equal(alone.returns, result.methods["CE"].returns)
     assert torch.equal(alone.events, result.methods["CE"].events)
+
+
+def test_methods_in_worker_processes_give_the_same_numbers_to_the_bit(
+    artifacts: Artifacts,
+) -> None:
+    """Sampled actions too: each method draws only from its own env's generator, so which
+    process measures it, and after which other method, changes nothing."""
+    names = ["RAN", "IL", "IA", "Scripted-CE"]
+    here = evaluate_methods(artifacts, names, episodes=E, seed=7, actions="sampled")
+    apart = evaluate_methods(
+        artifacts,
+        names,
+        episodes=E,
+        seed=7,
+        actions="sampled",
+        workers=2,
+        mp_context=worker_context(),
+    )
+    assert list(apart.methods) == names
+    for name in names:
+        a, b = here.methods[name], apart.methods[name]
+        for field in ("returns", "events", "shares", "groups"):
+            assert torch.equal(getattr(a, field), getattr(b, field)), (name, field)
+        assert torch.equal(a.communication.up, b.communication.up)
+        assert torch.equal(a.communication.down, b.communication.down)
+    assert json.dumps(_without_wall_time(here.to_dict())) == json.dumps(
+        _without_wall_time(apart.to_dict())
+    )
+
+
+def _fail_naming_the_process(*args: object) -> None:
+    raise ConfigError(f"measured in process {os.getpid()}")
+
+
+@pytest.mark.parametrize("start", ["worker_context", "spawn"])
+def test_workers_measure_in_other_processes_and_their_errors_reach_the_caller(
+    artifacts: Artifacts, monkeypatch: pytest.MonkeyPatch, start: str
+) -> None:
+    """A forked worker sees the patched measurement; a spawned one (``mp_context=None``)
+    imports the module afresh and measures for real, as the parent does."""
+    if start == "spawn":
+        names = ["CE", "Scripted-CE"]
+        apart = evaluate_methods(artifacts, names, episodes=2, seed=7, workers=2)
+        here = evaluate_methods(artifacts, names, episodes=2, seed=7)
+        for name in names:
+            assert torch.equal(apart.methods[name].returns, here.methods[name].returns)
+        return
+    monkeypatch.setattr(evaluate, "_measure_built", _fail_naming_the_process)
+    with pytest.raises(ConfigError, match=r"measured in process \d+$") as raised:
+        evaluate_methods(
+            artifacts, ["CE", "AT", "IL"], episodes=2, workers=2, mp_context=worker_context()
+        )
+    assert int(str(raised.value).split()[-1]) != os.getpid()
+
+
+def _sleep(seconds: float) -> None:
+    time.sleep(seconds)
+
+
+def _start_sleeping_workers() -> None:
+    context = worker_context()
+    with concurrent.futures.ProcessPoolExecutor(2, context, evaluate.init_worker) as pool:
+        list(pool.map(_sleep, [60, 60]))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux's")
+def test_workers_end_with_the_process_that_started_them() -> None:
+    """A stage process killed by the pipeline (SIGTERM) leaves no worker behind holding what it
+    inherited, such as the stage's lock."""
+    stage = worker_context().Process(target=_start_sleeping_workers)
+    stage.start()
+    children: list[str] = []
+    for _ in range(100):
+        children = Path(f"/proc/{stage.pid}/task/{stage.pid}/children").read_text().split()
+        if len(children) == 2:
+            break
+        time.sleep(0.1)
+    assert len(children) == 2
+    stage.terminate()
+    stage.join()
+    deadline = time.monotonic() + 10
+    while any(_alive(pid) for pid in children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(pid) for pid in children)
+
+
+def _alive(pid: str) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_workers_are_refused_where_they_cannot_run(artifacts: Artifacts) -> None:
+    for bad in (0, 1.5, True):
+        with pytest.raises(ConfigError, match="workers="):
+            evaluate_methods(artifacts, ["CE"], episodes=E, workers=bad)
+    with pytest.raises(ConfigError, match="workers are CPU processes"):
+        evaluate_methods(artifacts, ["CE"], episodes=E, workers=2, device="cuda")
+
+
+def _without_wall_time(doc: dict) -> dict:
+    for row in doc["methods"].values():
+        row.pop("wall_time_s")
+    return doc
 
 
 def test_ci95_on_a_hand_computed_case() -> None:

@@ -2,6 +2,7 @@
 hand-built run."""
 
 import json
+import os
 import re
 from pathlib import Path
 
@@ -11,10 +12,11 @@ from PIL import Image
 from stage_records import write_stages
 
 from iamappo.common.artifact import read_artifact
-from iamappo.common.errors import CheckpointError
+from iamappo.common.errors import CheckpointError, ConfigError
 from iamappo.common.networks import GaussianActor
 from iamappo.common.runlog import RunLog
 from iamappo.env.config import FMAConfig
+from iamappo.evaluation import report
 from iamappo.evaluation.evaluate import evaluate_methods, write
 from iamappo.evaluation.methods import Artifacts
 from iamappo.evaluation.report import (
@@ -30,6 +32,7 @@ from iamappo.evaluation.report import (
 )
 from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim
 from iamappo.mappo.trainer import EPISODE_COLUMNS
+from iamappo.pipeline.processes import worker_context
 
 ENV = FMAConfig(episode_length=10)
 
@@ -207,6 +210,28 @@ def test_write_report_writes_the_report_its_figures_and_gif_into_its_record(
         assert Image.open(out / png).size[0] > 300
     with Image.open(out / "episode_IA.gif") as gif:
         assert gif.n_frames == ENV.episode_length // 2 + 1
+
+
+def test_the_gif_drawn_in_a_process_beside_the_plots_is_the_same_report(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = make_run(tmp_path / "run")
+    here = read_artifact(write_report(root, tmp_path / "here", report_config("smoke", 3)))
+    apart = write_report(
+        root, tmp_path / "apart", report_config("smoke", 3), mp_context=worker_context()
+    )
+    assert read_artifact(apart).files == here.files  # every file's sha256, the GIF's among them
+    monkeypatch.setattr(report, "render_method", _fail_naming_the_process)
+    with pytest.raises(ConfigError, match=r"rendered in process \d+$") as raised:
+        write_report(
+            root, tmp_path / "failed", report_config("smoke", 3), mp_context=worker_context()
+        )
+    assert int(str(raised.value).split()[-1]) != os.getpid()
+    assert not (tmp_path / "failed" / "artifact.json").exists()
+
+
+def _fail_naming_the_process(*args: object, **kwargs: object) -> None:
+    raise ConfigError(f"rendered in process {os.getpid()}")
 
 
 def test_write_report_refuses_metrics_altered_after_the_evaluation(tmp_path: Path) -> None:

@@ -372,6 +372,7 @@ def _artifacts(args: argparse.Namespace) -> Any:
 def _evaluate(args: argparse.Namespace) -> None:
     _outside_any_run(args.out)
     from iamappo.evaluation.evaluate import evaluate_methods, write
+    from iamappo.pipeline.processes import worker_context
 
     result = evaluate_methods(
         _artifacts(args),
@@ -381,6 +382,8 @@ def _evaluate(args: argparse.Namespace) -> None:
         device=args.device,
         skip_missing=True,
         actions=args.actions,
+        workers=args.workers,
+        mp_context=worker_context(),
     )
     paths = write(result, args.out)
     rows = {name: m.metrics() for name, m in result.methods.items()}
@@ -920,6 +923,14 @@ def _evaluate_args(p: argparse.ArgumentParser) -> None:
         choices=("mean", "sampled"),
         default="mean",
         help="how each learned pi_s acts: its mean action, or a sample of its Gaussian",
+    )
+    p.add_argument(
+        "--workers",
+        type=_at_least(1),
+        default=1,
+        metavar="N",
+        help="measure the methods in N processes of one torch thread each, e.g. one per CPU: "
+        "the same numbers, sooner (default: 1, in this process)",
     )
     _device(p)
 

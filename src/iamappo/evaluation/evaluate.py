@@ -15,11 +15,19 @@ identities of the artifacts it ran to the sha256 of those files; the schema is d
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
+import ctypes
 import dataclasses
+import functools
 import io
 import json
 import math
+import multiprocessing
+import multiprocessing.context
+import os
+import signal
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -219,6 +227,8 @@ def evaluate_methods(
     device: str = "cpu",
     skip_missing: bool = False,
     actions: str = "mean",
+    workers: int = 1,
+    mp_context: multiprocessing.context.BaseContext | None = None,
 ) -> EvaluationResult:
     """Each method of ``names`` on the same ``episodes`` seeded episodes (one batch per method).
 
@@ -226,31 +236,92 @@ def evaluate_methods(
     (``Artifacts.imitate``, ``finetune_ce`` or ``finetune_il`` is None) raises the ConfigError of
     :func:`iamappo.evaluation.methods.build`, or with ``skip_missing`` is left out and listed in
     ``EvaluationResult.skipped``. A corrupt or mismatched artifact always raises
-    CheckpointError. Raises ConfigError for an unknown name, ``episodes < 2`` or nothing left
-    to evaluate.
+    CheckpointError. Raises ConfigError for an unknown name, ``episodes < 2``, ``workers < 1``,
+    ``workers > 1`` on a device other than the CPU, or nothing left to evaluate.
+
+    ``workers > 1`` measures the methods in up to that many processes of one torch thread each
+    (:func:`init_worker`), started by ``mp_context`` (None: spawned), each method whole in one
+    of them. Every method is still built here first, so that a missing or corrupt artifact is
+    refused before any worker starts. The numbers are those of one process of one thread, to
+    the bit: each method draws only from its own env's generator. At these batch sizes a
+    rollout is bound by per-operation overhead, so a second thread in one process gains little
+    where a second process halves the time (docs/benchmarks.md, "Evaluation in worker
+    processes"). The first error a worker raises is raised here, and the methods not yet
+    started are cancelled.
     """
     if episodes < 2:
         raise ConfigError(f"episodes={episodes}: a confidence interval needs >= 2 episodes")
     chosen = list(dict.fromkeys(method(n).name for n in names))
     if not chosen:
         raise ConfigError(f"names is empty: give some of {list(METHODS)}")
+    if not is_int(workers) or workers < 1:
+        raise ConfigError(f"workers={workers!r}: must be an int >= 1 (1: in this process)")
+    if workers > 1 and torch.device(device).type != "cpu":
+        raise ConfigError(
+            f"workers={workers} with device={device!r}: workers are CPU processes; use "
+            "workers=1 on an accelerator"
+        )
     _, record = distill.load(artifacts.distill)
     env_config = FMAConfig.from_dict(record.env)
     identities = artifact_identities(artifacts)
-    results: dict[str, MethodResult] = {}
+    built: dict[str, tuple[DivisionRule, Policy]] = {}
     skipped: dict[str, str] = {}
     for name in chosen:
         try:
-            rule, policy = build(name, artifacts, device=device, actions=actions)
+            built[name] = build(name, artifacts, device=device, actions=actions)
         except ConfigError as err:  # names are valid (checked above): an artifact is not given
             if not skip_missing:
                 raise
             skipped[name] = str(err)
-            continue
-        results[name] = measure(METHODS[name], env_config, rule, policy, episodes, seed, device)
-    if not results:
+    if not built:
         raise ConfigError(f"no method could be evaluated: {skipped}")
+    if workers == 1 or len(built) == 1:
+        results = {
+            name: measure(METHODS[name], env_config, *parts, episodes, seed, device)
+            for name, parts in built.items()
+        }
+    else:
+        run = functools.partial(_measure_built, artifacts, env_config, episodes, seed, actions)
+        context = mp_context or multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(
+            min(workers, len(built)), context, init_worker
+        ) as pool:
+            try:
+                results = dict(zip(built, pool.map(run, built), strict=True))
+            except BaseException:
+                pool.shutdown(cancel_futures=True)
+                raise
     return EvaluationResult(episodes, seed, env_config, identities, results, skipped, actions)
+
+
+def init_worker() -> None:
+    """The initializer of a helper process that measures or draws episodes (the workers of
+    :func:`evaluate_methods`, the report's GIF): one torch thread, its own CPU; on Linux it
+    also ends when the process that started it ends, killed or not, so that none is left
+    holding what it inherited (a stage's lock)."""
+    torch.set_num_threads(1)
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() == 1:  # the parent ended before the line above
+            os._exit(1)
+
+
+PR_SET_PDEATHSIG = 1
+"""Linux's prctl option: the signal a process gets when its parent ends."""
+
+
+def _measure_built(
+    artifacts: Artifacts,
+    env_config: FMAConfig,
+    episodes: int,
+    seed: int,
+    actions: str,
+    name: str,
+) -> MethodResult:
+    """Method ``name`` built from ``artifacts`` and measured on the CPU, in a worker process."""
+    rule, policy = build(name, artifacts, actions=actions)
+    return measure(METHODS[name], env_config, rule, policy, episodes, seed)
 
 
 def artifact_identities(artifacts: Artifacts) -> dict[str, dict[str, Any] | None]:

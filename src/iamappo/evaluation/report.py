@@ -7,8 +7,12 @@ the terms, the events and ``comm_*_kB`` per episode) and the stages' ``metrics.c
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import functools
 import math
+import multiprocessing
+import multiprocessing.context
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,7 +24,7 @@ from iamappo.common.artifact import read_artifact, write_artifact
 from iamappo.common.lock import hold
 from iamappo.common.runlog import read_csv
 from iamappo.env.core import EVENTS, TERMS
-from iamappo.evaluation.evaluate import read_metrics
+from iamappo.evaluation.evaluate import init_worker, read_metrics
 from iamappo.evaluation.methods import METHODS, PAPER_METHODS, Artifacts
 from iamappo.evaluation.plots import CURVES, plot_curves, stage_of
 from iamappo.evaluation.render import render_method
@@ -286,40 +290,42 @@ def report_config(preset: str, gif_seed: int) -> dict[str, Any]:
 
 
 def write_report(
-    root: str | Path, out_dir: str | Path, config: Mapping[str, Any], device: str = "cpu"
+    root: str | Path,
+    out_dir: str | Path,
+    config: Mapping[str, Any],
+    device: str = "cpu",
+    mp_context: multiprocessing.context.BaseContext | None = None,
 ) -> Path:
     """``report.md``, its PNGs and GIF, from the stages of a reproduce run under ``root``.
 
     Reads ``root/evaluate`` (metrics, checked against its record), the ``metrics.csv`` of every
     training stage, and renders an IA-MAPPO episode; writes everything into ``out_dir`` with the
-    stage's record last. ``config`` is :func:`report_config`'s. Takes the lock of ``out_dir``
-    first, until the process exits (LockError if another process writes there).
+    stage's record last. ``config`` is :func:`report_config`'s. With ``mp_context`` (a
+    ``multiprocessing`` context) the episode is rendered in a process of it, of one torch
+    thread, while this one plots (the same GIF: the episodes are seeded and IA acts with its
+    mean action); with None, here after the plots. Takes the lock of ``out_dir`` first, until
+    the process exits (LockError if another process writes there).
     """
     root, out = Path(root), Path(out_dir)
     hold(out)
     doc = read_metrics(root / "evaluate")
     methods = doc["methods"]
+    seed = config["gif_seed"]
+    render = functools.partial(
+        render_method, Artifacts.in_run(root), "IA", out / "episode_IA.gif", seed, device=device
+    )
+    if mp_context is None:
+        images, curves = _plots(root, out, methods)
+        gif = render()
+    else:
+        with concurrent.futures.ProcessPoolExecutor(1, mp_context, init_worker) as pool:
+            rendering = pool.submit(render)
+            images, curves = _plots(root, out, methods)
+            gif = rendering.result()
     r_at = {
         "CE": r_at_trend(root / "finetune_ce" / "metrics.csv"),
         "IL": r_at_trend(root / "finetune_il" / "metrics.csv"),
     }
-    images = [
-        plot_returns(methods, out / "fig3_returns.png"),
-        plot_events(methods, out / "fig4a_events.png"),
-        plot_r_at_parts(methods, out / "fig4c_r_at_parts.png"),
-        plot_curves(
-            {"AT (under CE)": root / "finetune_ce", "IA (under IL)": root / "finetune_il"},
-            out / "fig4b_r_at.png",
-            ["episode/R_at", "episode/R"],
-        ),
-    ]
-    curves = []
-    for name in ("teacher8", "teacher4", "distill", "imitate"):
-        png = out / f"curves_{name}.png"
-        images.append(plot_curves({name: root / name}, png, CURVES[stage_of(root / name)]))
-        curves.append(f"![{name}]({png.name})")
-    seed = config["gif_seed"]
-    gif = render_method(Artifacts.in_run(root), "IA", out / "episode_IA.gif", seed, device=device)
     if gif.reunited:
         shown = (
             "of those whose swarm splits and is re-united afterwards, the one well-formed "
@@ -354,6 +360,26 @@ def write_report(
         upstream={"evaluate": read_artifact(root / "evaluate").identity()},
     )
     return out
+
+
+def _plots(root: Path, out: Path, methods: Mapping[str, Summary]) -> tuple[list[Path], list[str]]:
+    """The report's PNGs, written into ``out``, and the Markdown lines of the stages' curves."""
+    images = [
+        plot_returns(methods, out / "fig3_returns.png"),
+        plot_events(methods, out / "fig4a_events.png"),
+        plot_r_at_parts(methods, out / "fig4c_r_at_parts.png"),
+        plot_curves(
+            {"AT (under CE)": root / "finetune_ce", "IA (under IL)": root / "finetune_il"},
+            out / "fig4b_r_at.png",
+            ["episode/R_at", "episode/R"],
+        ),
+    ]
+    curves = []
+    for name in ("teacher8", "teacher4", "distill", "imitate"):
+        png = out / f"curves_{name}.png"
+        images.append(plot_curves({name: root / name}, png, CURVES[stage_of(root / name)]))
+        curves.append(f"![{name}]({png.name})")
+    return images, curves
 
 
 REPORT = """# IA-MAPPO reproduction — preset `{preset}`

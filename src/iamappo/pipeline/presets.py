@@ -422,7 +422,7 @@ PRESETS: dict[str, Preset] = {
         imitate=ImitateConfig(dagger_rounds=4, dagger_episodes=128),
         finetune_mappo={"total_env_steps": 1_500_000},
         episodes=600,
-        seconds=_seconds(280, 290, 270, 80, 410, 440, 35, 15, select_il=20),
+        seconds=_seconds(280, 290, 270, 80, 410, 440, 22, 9, select_il=20),
         open_points=True,
         ia_takes_at="candidate",
         # pick_episodes: IA's pi_s, its own or AT's, picked on 1,024 more episodes
@@ -453,7 +453,7 @@ PRESETS: dict[str, Preset] = {
         finetune_mappo={"total_env_steps": 130_000, "init_log_std": math.log(0.3)},
         select_episodes=128,
         episodes=200,
-        seconds=_seconds(57, 103, 58, 22, 45, 48, 21, 18, select_il=5),
+        seconds=_seconds(57, 103, 58, 22, 45, 48, 12, 11, select_il=5),
     ),
     "smoke": _preset(
         "smoke",

@@ -6,6 +6,7 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.context
 import multiprocessing.forkserver
+import sys
 
 PRELOAD = ("iamappo.pipeline.reproduce", "torch._dynamo", "torch.utils.tensorboard")
 """What the stage processes' fork server imports once: torch and every stage, and what torch
@@ -34,3 +35,18 @@ def start_stage_server() -> None:
     :data:`PRELOAD` while this process does other work; the first stage then need not wait."""
     if stage_context().get_start_method() == "forkserver":
         multiprocessing.forkserver.ensure_running()
+
+
+def worker_context() -> multiprocessing.context.BaseContext:
+    """How a process that has imported torch starts its helpers (the evaluation's workers, the
+    report's GIF; :func:`~iamappo.evaluation.evaluate.evaluate_methods`): forked on Linux, where
+    a fork starts at once with every import done and each helper runs one torch thread, so it
+    never enters the OpenMP pool it was forked from (as PyTorch's own data-loader workers do);
+    else :func:`stage_context`'s. A stage process cannot reuse the pipeline's fork server: it
+    would start a server of its own, importing :data:`PRELOAD` again (two workers answered
+    after 0.06 s forked, 4.0 s spawned and 5.7 s from a new fork server, inside a stage process
+    on a 2-core VM; docs/benchmarks.md, "Evaluation in worker processes"). Python 3.12 and
+    newer warn (DeprecationWarning) when a process that runs threads forks."""
+    if sys.platform.startswith("linux"):
+        return multiprocessing.get_context("fork")
+    return stage_context()

@@ -57,7 +57,7 @@ from iamappo.pipeline.presets import (
     stage_threads,
     usable_cpus,
 )
-from iamappo.pipeline.processes import stage_context
+from iamappo.pipeline.processes import stage_context, worker_context
 from iamappo.stages import distill, finetune, imitate, teacher
 from iamappo.stages.finetune import PICKS
 
@@ -458,8 +458,20 @@ class Pipeline:
         names = list(METHODS)
 
         def run(out: Path, resume: bool) -> None:
+            import torch
+
+            # on the CPU, the stage's threads as processes of one thread each: the same
+            # numbers, sooner
+            cpu = torch.device(self.device).type == "cpu"
+            workers = torch.get_num_threads() if cpu else 1
             result = evaluate_methods(
-                artifacts, names, episodes=p.episodes, seed=p.eval_seed, device=self.device
+                artifacts,
+                names,
+                episodes=p.episodes,
+                seed=p.eval_seed,
+                device=self.device,
+                workers=workers,
+                mp_context=worker_context(),
             )
             write(result, out)
 
@@ -468,10 +480,16 @@ class Pipeline:
 
     def _report(self) -> StagePlan:
         config = report_config(self.preset.name, self.preset.seed)
-        return StagePlan(
-            config,
-            lambda out, _: write_report(self.root, out, config, self.device),
-        )
+
+        def run(out: Path, resume: bool) -> None:
+            import torch
+
+            # on the CPU with a second thread, the GIF is drawn in a process of its own beside
+            # the plots
+            apart = torch.device(self.device).type == "cpu" and torch.get_num_threads() > 1
+            write_report(self.root, out, config, self.device, worker_context() if apart else None)
+
+        return StagePlan(config, run)
 
 
 def _stage_process(
