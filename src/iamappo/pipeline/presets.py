@@ -453,7 +453,9 @@ PRESETS: dict[str, Preset] = {
         finetune_mappo={"total_env_steps": 130_000, "init_log_std": math.log(0.3)},
         select_episodes=128,
         episodes=200,
-        seconds=_seconds(57, 103, 58, 22, 45, 48, 12, 11, select_il=5),
+        # seconds: a clean-clone run's stage times on a 2-core VM (2026-12-25, 521 s of stages;
+        # docs/benchmarks.md), a stage run beside another at its time on two threads
+        seconds=_seconds(100, 175, 71, 42, 78, 87, 19, 12, select_il=5),
     ),
     "smoke": _preset(
         "smoke",
