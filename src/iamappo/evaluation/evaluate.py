@@ -245,7 +245,7 @@ def evaluate_methods(
     refused before any worker starts. The numbers are those of one process of one thread, to
     the bit: each method draws only from its own env's generator. At these batch sizes a
     rollout is bound by per-operation overhead, so a second thread in one process gains little
-    where a second process halves the time (docs/benchmarks.md, "Evaluation in worker
+    where a second process cuts it to about 60 % (docs/benchmarks.md, "Evaluation in worker
     processes"). The first error a worker raises is raised here, and the methods not yet
     started are cancelled.
     """

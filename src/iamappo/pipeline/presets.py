@@ -454,8 +454,8 @@ PRESETS: dict[str, Preset] = {
         select_episodes=128,
         episodes=200,
         # seconds: a clean-clone run's stage times on a 2-core VM (2026-12-25, 521 s of stages;
-        # docs/benchmarks.md), a stage run beside another at its time on two threads
-        seconds=_seconds(100, 175, 71, 42, 78, 87, 19, 12, select_il=5),
+        # docs/benchmarks.md), those that ran on one thread beside another divided by ONE_THREAD
+        seconds=_seconds(100, 175, 71, 42, 78, 78, 19, 12, select_il=5),
     ),
     "smoke": _preset(
         "smoke",
