@@ -166,7 +166,9 @@ def _sleep(seconds: float) -> None:
 
 def _start_sleeping_workers() -> None:
     context = worker_context()
-    with concurrent.futures.ProcessPoolExecutor(2, context, evaluate.init_worker) as pool:
+    with concurrent.futures.ProcessPoolExecutor(
+        2, context, evaluate.init_worker, (os.getpid(),)
+    ) as pool:
         list(pool.map(_sleep, [60, 60]))
 
 

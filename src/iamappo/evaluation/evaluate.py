@@ -284,7 +284,7 @@ def evaluate_methods(
         run = functools.partial(_measure_built, artifacts, env_config, episodes, seed, actions)
         context = mp_context or multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(
-            min(workers, len(built)), context, init_worker
+            min(workers, len(built)), context, init_worker, (os.getpid(),)
         ) as pool:
             try:
                 results = dict(zip(built, pool.map(run, built), strict=True))
@@ -294,21 +294,20 @@ def evaluate_methods(
     return EvaluationResult(episodes, seed, env_config, identities, results, skipped, actions)
 
 
-def init_worker() -> None:
-    """The initializer of a helper process that measures or draws episodes (the workers of
-    :func:`evaluate_methods`, the report's GIF): one torch thread, its own CPU; on Linux it
-    also ends when the process that started it ends, killed or not, so that none is left
-    holding what it inherited (a stage's lock)."""
-    torch.set_num_threads(1)
-    if sys.platform.startswith("linux"):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-        if os.getppid() == 1:  # the parent ended before the line above
-            os._exit(1)
-
-
 PR_SET_PDEATHSIG = 1
 """Linux's prctl option: the signal a process gets when its parent ends."""
+
+
+def init_worker(parent: int) -> None:
+    """The initializer of a helper process that measures or draws episodes (the workers of
+    :func:`evaluate_methods`, the report's GIF), started by process ``parent``: one torch
+    thread, its own CPU; on Linux it also ends when ``parent`` ends, killed or not, so that
+    none is left holding what it inherited (a stage's lock)."""
+    torch.set_num_threads(1)
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:  # the parent ended before the line above
+            os._exit(1)
 
 
 def _measure_built(

@@ -13,6 +13,7 @@ import functools
 import math
 import multiprocessing
 import multiprocessing.context
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -318,7 +319,9 @@ def write_report(
         images, curves = _plots(root, out, methods)
         gif = render()
     else:
-        with concurrent.futures.ProcessPoolExecutor(1, mp_context, init_worker) as pool:
+        with concurrent.futures.ProcessPoolExecutor(
+            1, mp_context, init_worker, (os.getpid(),)
+        ) as pool:
             rendering = pool.submit(render)
             images, curves = _plots(root, out, methods)
             gif = rendering.result()

@@ -458,19 +458,13 @@ class Pipeline:
         names = list(METHODS)
 
         def run(out: Path, resume: bool) -> None:
-            import torch
-
-            # on the CPU, the stage's threads as processes of one thread each: the same
-            # numbers, sooner
-            cpu = torch.device(self.device).type == "cpu"
-            workers = torch.get_num_threads() if cpu else 1
             result = evaluate_methods(
                 artifacts,
                 names,
                 episodes=p.episodes,
                 seed=p.eval_seed,
                 device=self.device,
-                workers=workers,
+                workers=self._helpers(),
                 mp_context=worker_context(),
             )
             write(result, out)
@@ -482,14 +476,19 @@ class Pipeline:
         config = report_config(self.preset.name, self.preset.seed)
 
         def run(out: Path, resume: bool) -> None:
-            import torch
-
-            # on the CPU with a second thread, the GIF is drawn in a process of its own beside
-            # the plots
-            apart = torch.device(self.device).type == "cpu" and torch.get_num_threads() > 1
-            write_report(self.root, out, config, self.device, worker_context() if apart else None)
+            # with a second helper, the GIF is drawn in a process of its own beside the plots
+            apart = worker_context() if self._helpers() > 1 else None
+            write_report(self.root, out, config, self.device, apart)
 
         return StagePlan(config, run)
+
+    def _helpers(self) -> int:
+        """How many one-thread helper processes a stage running now may use (the evaluation's
+        workers, the report's GIF): its torch threads on the CPU, none beside it elsewhere (a
+        forked helper cannot use an accelerator). The same numbers either way, sooner."""
+        import torch
+
+        return torch.get_num_threads() if torch.device(self.device).type == "cpu" else 1
 
 
 def _stage_process(
