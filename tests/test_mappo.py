@@ -746,3 +746,41 @@ def test_select_restart_goes_on_from_the_best_actor_after_a_worse_score(tmp_path
     assert not all(torch.equal(v, plain.actor.state_dict()[k]) for k, v in seen[4].items())
     with pytest.raises(ValueError, match="select_restart"):
         run(tmp_path / "none", select_restart=True)
+
+
+def test_an_update_without_the_actor_trains_only_the_critic() -> None:
+    env = FMAEnv(ENV, num_envs=4, seed=0)
+    learner = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY)
+    actor = {k: v.clone() for k, v in learner.actor.state_dict().items()}
+    critic = {k: v.clone() for k, v in learner.critic.state_dict().items()}
+    rollout, _ = collect_rollout(env, learner, TASK, steps=5)
+    stats = learner.update(rollout, train_actor=False)
+    assert all(torch.equal(v, actor[k]) for k, v in learner.actor.state_dict().items())
+    assert not torch.equal(
+        learner.critic.state_dict()["value.net.0.weight"], critic["value.net.0.weight"]
+    )
+    assert learner.actor_opt.state_dict()["state"] == {}
+    # the actor did not move, so every ratio of every minibatch is 1
+    assert stats["policy/approx_kl"] == pytest.approx(0.0, abs=1e-7)
+    assert stats["policy/clip_fraction"] == 0.0
+
+
+def test_critic_warmup_holds_the_actor_for_its_iterations_then_trains_it(tmp_path: Path) -> None:
+    config = dataclasses.replace(TINY, total_env_steps=120, critic_warmup=3)  # 6 iterations
+    start = MAPPO(ENV.team_obs_dim, ENV.state_dim, ENV.num_agents, TINY).actor
+    learner = run(tmp_path / "warm", config, init_actor=start.state_dict())
+    kl = read_csv(tmp_path / "warm" / "metrics.csv")["policy/approx_kl"]
+    assert kl[:3] == pytest.approx([0.0] * 3, abs=1e-7)
+    assert kl[3] > 1e-6  # the first iteration that trains the actor
+    assert not torch.equal(
+        learner.actor.state_dict()["mean.net.0.weight"], start.state_dict()["mean.net.0.weight"]
+    )
+    # without the warm-up the actor moves from the first iteration on
+    run(tmp_path / "cold", dataclasses.replace(config, critic_warmup=0))
+    assert read_csv(tmp_path / "cold" / "metrics.csv")["policy/approx_kl"][0] > 1e-6
+
+
+@pytest.mark.parametrize("warmup", [-1, 6])
+def test_a_critic_warmup_outside_the_run_is_refused(warmup: int) -> None:
+    with pytest.raises(ConfigError, match=r"critic_warmup.*\[0, 6\)"):
+        dataclasses.replace(TINY, total_env_steps=120, critic_warmup=warmup)

@@ -85,6 +85,12 @@ class MAPPOConfig(ConfigBase):
     the term keeps the policy near it. At equal stds sigma it is ||mu - mu_init||^2 /
     (2 sigma^2) per agent-step (50 ||mu - mu_init||^2 at fine-tuning's 0.1), so its scale
     goes with the std. 0: no term; > 0 needs an initial actor."""
+    critic_warmup: int = 0
+    """Iterations at the start of training in which only the critic learns: the actor (its
+    weights, input statistics and optimiser) stays as it started, while the critic, which
+    fine-tuning starts from scratch, learns the values of the policy it will judge
+    (docs/assumptions.md). They count toward ``total_env_steps``, and the learning-rate
+    schedule runs through them. 0: none."""
     seed: int = 0
     """Seed of the env, the action noise and the minibatch order."""
     device: str = "cpu"
@@ -109,6 +115,12 @@ class MAPPOConfig(ConfigBase):
             need(getattr(self, name) > 0, name, "must be > 0")
         need(self.ent_coef >= 0, "ent_coef", "must be >= 0")
         need(self.init_kl_coef >= 0, "init_kl_coef", "must be >= 0 (0: no term)")
+        need(
+            0 <= self.critic_warmup < self.num_iterations,
+            "critic_warmup",
+            f"must be in [0, {self.num_iterations}), under the run's iterations "
+            "(total_env_steps / (num_envs x rollout_steps)), or the actor never learns",
+        )
         need(
             abs(self.init_log_std) <= MAX_LOG_STD,
             "init_log_std",

@@ -257,8 +257,10 @@ class MAPPO:
             for group in opt.param_groups:
                 group["lr"] = base * scale
 
-    def update(self, rollout: Rollout) -> dict[str, float]:
-        """GAE, then ``update_epochs`` passes of clipped-surrogate minibatch updates."""
+    def update(self, rollout: Rollout, train_actor: bool = True) -> dict[str, float]:
+        """GAE, then ``update_epochs`` passes of clipped-surrogate minibatch updates; with
+        ``train_actor`` False only the critic learns, and the actor, its input statistics and
+        its optimiser stay as they are (its losses are still reported)."""
         c = self.config
         old_values = self.denormalize(rollout.value)
         advantages, returns = compute_gae(
@@ -305,9 +307,9 @@ class MAPPO:
                 # x[idx] as index_select: the same rows, several times faster on CPU
                 rows = [x.index_select(0, idx) for x in batch]
                 extra = [None if x is None else x.index_select(0, idx) for x in (acts, init_mean)]
-                self._minibatch(*rows, stats, *extra)
+                self._minibatch(*rows, stats, *extra, train_actor=train_actor)
         # input statistics move between iterations only, so the ratio of the first minibatch is 1
-        if c.update_obs_norm:
+        if c.update_obs_norm and train_actor:
             self.actor.obs_norm.update(self.actor.features(rollout.obs))
         self.critic.state_norm.update(self.critic.features(rollout.state))
         var = returns.var()
@@ -337,6 +339,7 @@ class MAPPO:
         stats: dict[str, list[float]],
         acts: torch.Tensor | None = None,
         init_mean: torch.Tensor | None = None,
+        train_actor: bool = True,
     ) -> None:
         c = self.config
         # policy: clipped surrogate, each agent a sample; [M, 1] advantages (team credit) are
@@ -369,10 +372,8 @@ class MAPPO:
                 f"non-finite loss (policy {actor_loss.item()}, value {value_loss.item()}): "
                 "lower actor_lr / critic_lr, or check the rewards for inf/NaN"
             )
-        for opt, loss, module in (
-            (self.actor_opt, actor_loss, self.actor),
-            (self.critic_opt, value_loss, self.critic),
-        ):
+        actor = ((self.actor_opt, actor_loss, self.actor),) if train_actor else ()
+        for opt, loss, module in (*actor, (self.critic_opt, value_loss, self.critic)):
             opt.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(module.parameters(), c.max_grad_norm)
@@ -652,7 +653,7 @@ def train(
             start = time.perf_counter()
             rollout, finished = collect_rollout(env, learner, task, config.rollout_steps, partial)
             collected = time.perf_counter()
-            metrics = learner.update(rollout)
+            metrics = learner.update(rollout, train_actor=run.step >= config.critic_warmup)
             elapsed = time.perf_counter() - start
             metrics |= episode_metrics(finished)
             metrics |= {
