@@ -51,7 +51,7 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as out:
                 finetune.train(config, args.run / "distill", out, progress=False)
                 ev = read_csv(Path(out) / "metrics.csv")["value/explained_variance"]
-            means = [sum(ev[a : a + WINDOW]) / WINDOW for a in windows]
+            means = [sum(w) / len(w) for w in (ev[a : a + WINDOW] for a in windows)]
             print(f"critic_lr {lr:g}, value_clip {clip:g}: " + ", ".join(f"{m:.2f}" for m in means))
 
 
