@@ -136,10 +136,8 @@ def test_current_says_which_stages_would_run_and_writes_nothing(
         pipeline.current("finetune_ce2")  # not a stage of this preset
 
 
-def test_side_by_side_a_process_starts_for_each_stage_that_runs_and_no_other(
-    smoke_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    root = copy(smoke_run, tmp_path)
+def record_starts(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The stages side-by-side runs start processes for, in the order they start them."""
     context, started = stage_context(), []
 
     class Recording:  # the stages' context, noting which stage each process is for
@@ -151,6 +149,14 @@ def test_side_by_side_a_process_starts_for_each_stage_that_runs_and_no_other(
             return context.Process(target=target, args=args)
 
     monkeypatch.setattr(reproduce, "stage_context", Recording)
+    return started
+
+
+def test_side_by_side_a_process_starts_for_each_stage_that_runs_and_no_other(
+    smoke_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = copy(smoke_run, tmp_path)
+    started = record_starts(monkeypatch)
     (root / "evaluate" / RECORD).unlink()  # evaluate runs, then report, which reads it
     pipeline = Pipeline(root, SMOKE, progress=False, jobs=2)
     pipeline.run()
@@ -360,6 +366,53 @@ def test_the_eta_side_by_side_is_the_longest_chain_of_stages() -> None:
     assert SMOKE.eta_minutes(jobs=2) == pytest.approx(((1 + 2) * 1.2 + 2 + 2 + 2 + 2 + 8) / 60)
 
 
+def test_side_by_side_the_longest_chain_of_stages_starts_first() -> None:
+    # a second AT run (1 s) shorter than IA's chain (imitate 1 s, then finetune_il 2): in
+    # the stages' order it would take the slot imitate frees, and IA's fine-tuning wait
+    two = SMOKE.override(
+        {
+            "finetune_il.from_at": "candidate",
+            "finetune_ce2.mappo.total_env_steps": 400,
+            "pick_episodes": 4,
+        }
+    )
+    assert two.stages.index("finetune_ce2") < two.stages.index("finetune_il")
+    assert two.launch_order == (
+        *STAGES[:3],
+        "imitate",
+        "finetune_ce",
+        "finetune_il",
+        "finetune_ce2",
+        "select_ce",
+        "select_il",
+        *STAGES[6:],
+    )
+    # two slots, 1.2x on one core: imitate 6-7.2 beside finetune_ce 6-8.4; finetune_il
+    # 7.2-9.6; finetune_ce2 8.4-9.6; both picks 9.6-10.8; evaluate 2 and report 8 (in the
+    # stages' order: finetune_ce2 7.2-8.4, finetune_il 8.4-10.8, select_il to 12, so 22 s)
+    assert two.eta_minutes(jobs=2) == pytest.approx(20.8 / 60)
+    longer = dataclasses.replace(two, seconds=two.seconds | {"finetune_ce2": 2.5})
+    # the second AT run 2.5 s, longer than IA's 2: it starts first
+    order = longer.launch_order
+    assert order.index("finetune_ce2") < order.index("finetune_il")
+
+
+def test_side_by_side_processes_start_in_the_launch_order(
+    smoke_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = copy(smoke_run, tmp_path)
+    started = record_starts(monkeypatch)
+    # finetune_il's chain (2 + 8 + 2 s) is the longest of the two ready at once with
+    # imitate cached: it starts before finetune_ce, which comes first in the stages' order
+    for name in ("finetune_ce", "finetune_il"):
+        shutil.rmtree(root / name)
+    longer = dataclasses.replace(SMOKE, seconds=SMOKE.seconds | {"finetune_il": 8})
+    assert longer.launch_order.index("finetune_il") < longer.launch_order.index("finetune_ce")
+    pipeline = Pipeline(root, longer, progress=False, jobs=2)
+    pipeline.run()
+    assert started[:2] == ["finetune_il", "finetune_ce"]
+
+
 def test_a_stage_nothing_can_run_beside_takes_every_cpu() -> None:
     assert upstream_of("finetune_il") == {"teacher8", "teacher4", "distill", "imitate"}
     assert upstream_of("teacher8") == {"teacher4"} and upstream_of("teacher4") == set()
@@ -404,9 +457,10 @@ def test_a_second_at_fine_tuning_runs_beside_the_others_and_both_picks_read_it(
     assert two.stages == (*STAGES[:5], "finetune_ce2", "select_ce", "finetune_il", "select_il",
                           *STAGES[6:])  # fmt: skip
     # on two slots (smoke's seconds; finetune_ce2 twice finetune_ce's budget, so 4 s; the
-    # picks 1 s, one thread each, 1.2x): teachers and distill 6 s; imitate 6-7.2 beside
-    # finetune_ce 6-8.4; finetune_ce2 7.2-12; finetune_il 8.4-10.8; both picks 12-13.2;
-    # evaluate 2 and report 8, alone
+    # picks 1 s, one thread each, 1.2x), the longest chain first: teachers and distill 6 s;
+    # finetune_ce2 6-10.8 beside imitate 6-7.2, then finetune_ce 7.2-9.6 and finetune_il
+    # 9.6-12; select_ce 10.8-12, select_il 12-13.2; evaluate 2 and report 8, alone
+    assert two.launch_order[3:5] == ("finetune_ce2", "imitate")
     assert two.eta_minutes(jobs=2) == pytest.approx(23.2 / 60)
     # on three slots of two cores, three stages at 2/3 of their speed x SHARED_CORES: imitate
     # (1.2 s) beside both AT runs, which have 1.2 s left and 3.6 left when it ends; finetune_il

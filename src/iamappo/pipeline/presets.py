@@ -240,18 +240,31 @@ class Preset:
         and ``select_ce`` after ``finetune_ce`` with :attr:`finetune_ce2`."""
         return tuple(self.graph)
 
+    @property
+    def launch_order(self) -> tuple[str, ...]:
+        """:attr:`stages` in the order side-by-side runs start those that are ready: the
+        longest chain first (a stage's :meth:`stage_seconds` plus the longest chain of the
+        stages that read it), ties in :attr:`stages`' order. With a second AT fine-tuning,
+        IA's (after imitate) then starts before the AT run that is shorter than it."""
+        graph, chain = self.graph, {}
+        for name in reversed(graph):
+            after = [chain[s] for s in graph if name in graph[s]]
+            chain[name] = self.stage_seconds(name) + max(after, default=0.0)
+        return tuple(sorted(graph, key=lambda name: -chain[name]))
+
     def eta_minutes(self, jobs: int = 1) -> float:
         """The preset's rough wall time in minutes on :data:`ETA_CPUS` CPU cores, its stages
         one after the other (``jobs=1``) or side by side as
         :class:`~iamappo.pipeline.reproduce.Pipeline` runs them: up to ``jobs`` at once, each
-        started in order as soon as its upstream stages have finished, each that shares the
+        started as soon as its upstream stages have finished (in :attr:`launch_order` where
+        more are ready than slots are free), each that shares the
         CPUs :data:`ONE_THREAD` times slower on its one core (a stage that runs :func:`alone`
         has them all); more stages than cores share the cores, each at ``cores / stages`` of
         its speed times :data:`SHARED_CORES` (measured for three stages on two cores)."""
         graph = self.graph
         if jobs == 1:
             return math.fsum(self.stage_seconds(name) for name in graph) / 60
-        todo, left, done, now = list(graph), {}, set(), 0.0  # left: seconds at full speed
+        todo, left, done, now = list(self.launch_order), {}, set(), 0.0  # left: at full speed
         while todo or left:
             for name in [s for s in todo if done.issuperset(graph[s])][: jobs - len(left)]:
                 own = 1.0 if alone(name, graph) else ONE_THREAD

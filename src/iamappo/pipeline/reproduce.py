@@ -294,14 +294,15 @@ class Pipeline:
 
     def _run_side_by_side(self, bar: tqdm) -> None:
         """Every stage that would run (:meth:`current`) in its own process, up to ``jobs`` at
-        once, each started as soon as its upstream stages have finished, with ``cpus // jobs``
+        once, each started as soon as its upstream stages have finished (the longest chain
+        first: :attr:`~iamappo.pipeline.presets.Preset.launch_order`), with ``cpus // jobs``
         torch threads (at least one), or every CPU where nothing can run beside it
         (:func:`~iamappo.pipeline.presets.stage_threads`); a current stage is passed over
         without a process. The first failure stops the others and is raised here."""
         context = stage_context()
         cpus = usable_cpus()
         results = context.Queue()
-        todo, finished, graph = list(self.preset.stages), set(), self.preset.graph
+        todo, finished, graph = list(self.preset.launch_order), set(), self.preset.graph
         running: dict[str, multiprocessing.process.BaseProcess] = {}
         stale: set[str] = set()  # found not current: so until it runs
         previous = signal.signal(signal.SIGTERM, _interrupt)  # so that `finally` stops them
