@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from PIL import Image
-from stage_records import write_stages
+from stage_records import record, write_stages
 
 from iamappo.common.artifact import read_artifact
 from iamappo.common.errors import CheckpointError, ConfigError
@@ -20,6 +20,7 @@ from iamappo.evaluation import report
 from iamappo.evaluation.evaluate import evaluate_methods, write
 from iamappo.evaluation.methods import Artifacts
 from iamappo.evaluation.report import (
+    READS,
     check_claims,
     claims_markdown,
     communication_markdown,
@@ -33,6 +34,7 @@ from iamappo.evaluation.report import (
 from iamappo.hierarchy.rules import DivisionPolicy, division_feature_dim
 from iamappo.mappo.trainer import EPISODE_COLUMNS
 from iamappo.pipeline.processes import worker_context
+from iamappo.stages.teacher import TeacherConfig
 
 ENV = FMAConfig(episode_length=10)
 
@@ -175,6 +177,8 @@ def make_run(root: Path) -> Path:
         ]
         log(run, mappo, [{**row, "episode/R": -100.0} for row in rows])
     for c in (8, 4):
+        config = TeacherConfig(formation=c).to_dict()
+        record(root / f"teacher{c}", ENV, "teacher", "actor", actor, config, {})
         log(root / f"teacher{c}", mappo, [dict.fromkeys(mappo, -1.0)] * 3)
     log(root / "distill", ("loss/distill", "holdout/mse"), [{"loss/distill": 1.0}] * 3)
     imitation = ("loss/train", "loss/heldout", "agreement/heldout")
@@ -193,7 +197,10 @@ def test_write_report_writes_the_report_its_figures_and_gif_into_its_record(
     figures += [f"curves_{name}.png" for name in ("teacher8", "teacher4", "distill", "imitate")]
     assert sorted(got.files) == sorted(["report.md", *figures, "episode_IA.gif"])
     assert got.config == {"preset": "smoke", "gif_seed": 3}
-    assert got.upstream == {"evaluate": read_artifact(root / "evaluate").identity()}
+    # bound to every stage whose files it read: the evaluation and each stage's log
+    assert got.upstream == {name: read_artifact(root / name).identity() for name in READS}
+    assert set(READS) == {"teacher8", "teacher4", "distill", "imitate", "finetune_ce",
+                          "finetune_il", "evaluate"}  # fmt: skip
     text = got.read("report.md").decode()
     assert sorted(re.findall(r"!\[[^]]*\]\(([^)]+)\)", text)) == sorted(
         [*figures, "episode_IA.gif"]

@@ -24,7 +24,7 @@ from iamappo.common.lock import LOCK
 from iamappo.evaluation.aggregate import Cell, aggregate_cell
 from iamappo.evaluation.evaluate import evaluate_methods, read_metrics, write
 from iamappo.evaluation.methods import METHODS, Artifacts
-from iamappo.evaluation.report import report_config, write_report
+from iamappo.evaluation.report import READS, report_config, write_report
 from iamappo.evaluation.shipped import export_policies
 from iamappo.pipeline import reproduce
 from iamappo.pipeline.presets import (
@@ -317,6 +317,20 @@ def test_a_record_from_before_a_config_field_existed_is_still_cached(
     again = Pipeline(root, SMOKE, progress=False)
     again.run()
     assert again.ran == ["teacher8"]  # retrained to the same files: nothing downstream moves
+
+
+def test_the_report_is_bound_to_every_stage_whose_files_it_reads(smoke_run: Path) -> None:
+    # it plots the training stages' logs (Fig. 4b from both fine-tunings): with IA keeping AT's
+    # pi_s, IA's fine-tuning can change behind an evaluation that stays current
+    report = read_artifact(smoke_run / "report")
+    read = ("teacher4", "teacher8", "distill", "imitate", "finetune_ce", "finetune_il")
+    assert set(report.upstream) == {*read, "evaluate"}
+    for name in read:
+        assert report.upstream[name] == read_artifact(smoke_run / name).identity(), name
+    assert set(UPSTREAM["report"]) == set(READS)  # the pipeline waits for each
+    candidate = SMOKE.override({"finetune_il.from_at": "candidate", "pick_episodes": 4})
+    assert "finetune_il" in candidate.graph["report"]
+    assert "finetune_il" not in candidate.graph["evaluate"]
 
 
 def test_a_stage_replaced_behind_the_cache_is_run_again(smoke_run: Path, tmp_path: Path) -> None:

@@ -223,7 +223,8 @@ def test_a_stage_current_with_all_its_upstream_is_no_task(smoke_sweep, tmp_path:
     ran, failures = _schedule(fake, root, plans, cells, [0, 1], 1, False, "cpu", 2)
     submitted = [(seed, stage) for kind, seed, stage in fake.log if kind == "submit"]
     assert submitted == [(1, "finetune_il"), (1, "evaluate"), (1, "report")]
-    assert fake.deps[1, "finetune_il"] == set() and fake.deps[1, "report"] == {(1, "evaluate")}
+    assert fake.deps[1, "finetune_il"] == set()
+    assert fake.deps[1, "report"] == {(1, "finetune_il"), (1, "evaluate")}
     assert fake.deps[1, "evaluate"] == {(1, "finetune_il")} and failures == []
 
 

@@ -360,9 +360,18 @@ def write_report(
         kind="report",
         files={"report.md": text.encode(), **files},
         config=config,
-        upstream={"evaluate": read_artifact(root / "evaluate").identity()},
+        upstream={name: read_artifact(root / name).identity() for name in READS},
     )
     return out
+
+
+CURVE_STAGES = ("teacher8", "teacher4", "distill", "imitate")
+"""The stages whose learning curves the report plots, beside the fine-tunings' Fig. 4b."""
+
+READS = (*CURVE_STAGES, "finetune_ce", "finetune_il", "evaluate")
+"""Every stage directory of a run whose files the report reads; its record binds each one's
+identity, so that a stage changed behind an unchanged evaluation (IA's fine-tuning, where IA
+keeps AT's pi_s) makes the report stale."""
 
 
 def _plots(root: Path, out: Path, methods: Mapping[str, Summary]) -> tuple[list[Path], list[str]]:
@@ -378,7 +387,7 @@ def _plots(root: Path, out: Path, methods: Mapping[str, Summary]) -> tuple[list[
         ),
     ]
     curves = []
-    for name in ("teacher8", "teacher4", "distill", "imitate"):
+    for name in CURVE_STAGES:
         png = out / f"curves_{name}.png"
         images.append(plot_curves({name: root / name}, png, CURVES[stage_of(root / name)]))
         curves.append(f"![{name}]({png.name})")

@@ -364,7 +364,9 @@ UPSTREAM: dict[str, tuple[str, ...]] = {
     "finetune_ce": ("distill",),
     "finetune_il": ("distill", "imitate"),
     "evaluate": ("distill", "imitate", "finetune_ce", "finetune_il"),
-    "report": ("evaluate",),
+    # the report plots the training stages' logs, not only the evaluation: each is upstream, so
+    # a fine-tuning that changes behind an unchanged evaluation (IA keeping AT's pi_s) re-runs it
+    "report": STAGES[:-1],
 }
 """The stage directories each stage reads: what must be finished before it starts (a preset's
 own is :attr:`Preset.graph`)."""
