@@ -572,9 +572,12 @@ def test_only_the_paper_preset_opens_points_and_lets_ia_keep_ats_pi_s() -> None:
     assert paper.finetune_il.replace(rule="ce", from_at="no") == paper.finetune_ce
     assert paper.finetune_il.from_at == "candidate" and paper.distill.collect == "central"
     assert "select_il" in paper.stages and "select_il" not in quick.stages
-    # IA's pick on 1,024 episodes; one AT fine-tuning (a second does not fit the paper's 30
-    # minutes: docs/assumptions.md, "every pick on 1,024 episodes"); neither at the quick budget
-    assert (paper.finetune_ce2, paper.pick_episodes) == (None, 1024)
+    # the picks on 1,024 episodes, and a second AT fine-tuning: finetune_ce's at lr 1e-3 and
+    # 1M env-steps, so that a seed stays within the paper's 30 minutes on two cores
+    # (docs/assumptions.md, "a second AT fine-tuning"); neither at the quick budget
+    second = paper.finetune_ce.replace(mappo={"actor_lr": 1e-3, "total_env_steps": 1_000_000})
+    assert (paper.finetune_ce2, paper.pick_episodes) == (second, 1024)
+    assert "select_ce" in paper.stages and paper.eta_minutes(jobs=2) <= 30
     assert (quick.finetune_ce2, quick.pick_episodes) == (None, 0)
     for config in (quick.finetune_ce, quick.finetune_il):
         assert (config.reward, config.mappo.actor_id, config.from_at) == ("R+R_at", False, "no")

@@ -35,10 +35,9 @@ def test_the_shipped_metrics_are_those_of_the_shipped_policies() -> None:
     doc = read_metrics(policies_dir() / "evaluate")
     held = pretrained_artifacts().given()
     # IA's pi_s is select_il's: the paper preset's IA keeps AT's pi_s where it scores better;
-    # AT's is finetune_ce's (the preset has one AT fine-tuning, so no select_ce)
-    assert held["finetune_ce"] == policies_dir() / "finetune_ce"
+    # AT's is select_ce's, the better of the preset's two AT fine-tunings
+    assert held["finetune_ce"] == policies_dir() / SELECT_CE
     assert held["finetune_il"] == policies_dir() / SELECT_IL
-    assert not (policies_dir() / SELECT_CE).exists()
     for field, where in held.items():
         assert doc["artifacts"][field] == read_artifact(where).identity(), field
     assert read_artifact(policies_dir() / "evaluate").upstream == doc["artifacts"]

@@ -880,7 +880,7 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
         "(finetune_ce and finetune_ce2 with imitate and finetune_il, select_ce with "
         "finetune_il and select_il; the teachers, one after the other, distill, evaluate and "
         "report, which nothing can run beside, with every CPU, as select_il without "
-        "select_ce); 2 on a 2-core machine takes about 83 %% of the time of 1 at the paper "
+        "select_ce); 2 on a 2-core machine takes about 81 %% of the time of 1 at the paper "
         "preset",
     )
     _task_arg(p)

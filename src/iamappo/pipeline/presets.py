@@ -307,6 +307,7 @@ def _preset(
     pick_episodes: int = 0,
     edge: bool = False,
     select_episodes: int = SELECT_EPISODES,
+    second_at: dict | None = None,
 ) -> Preset:
     tuned = FinetuneConfig().mappo.replace(**finetune_mappo)
     finetune = {"mappo": tuned, "select_every": SELECT_EVERY, "select_episodes": select_episodes}
@@ -317,6 +318,7 @@ def _preset(
     # edge: both fine-tunings also charge the steps near the area's edge (docs/assumptions.md,
     # "an edge closer in fine-tuning")
     finetune = finetune | {"reward": "R+R_at+shape+edge"} if edge else finetune
+    at = FinetuneConfig(rule="ce", **finetune)
     return Preset(
         name=name,
         teacher8=TeacherConfig(
@@ -330,12 +332,15 @@ def _preset(
         teacher4=TeacherConfig(formation=4, env=env, mappo=teacher4, starts="scripted"),
         distill=distill,
         imitate=imitate,
-        finetune_ce=FinetuneConfig(rule="ce", **finetune),
+        finetune_ce=at,
         # ia_takes_at: what IA's fine-tuning takes from AT's pi_s (docs/assumptions.md, "IA's
         # fine-tuning and AT's pi_s")
         finetune_il=FinetuneConfig(rule="il", from_at=ia_takes_at, **finetune),
         episodes=episodes,
         seconds=seconds,
+        # second_at: a second AT fine-tuning, finetune_ce's config with these mappo fields
+        # (docs/assumptions.md, "every pick on 1,024 episodes, and a second AT fine-tuning")
+        finetune_ce2=None if second_at is None else at.replace(mappo=second_at),
         pick_episodes=pick_episodes,
     )
 
@@ -444,6 +449,7 @@ PRESETS: dict[str, Preset] = {
         # (docs/assumptions.md, "every pick on 1,024 episodes")
         pick_episodes=1024,
         edge=True,
+        second_at={"actor_lr": 1e-3, "total_env_steps": 1_000_000},
     ),
     "quick": _preset(
         "quick",
