@@ -21,6 +21,7 @@ from iamappo.evaluation.aggregate import (
     aggregate_markdown,
     bars,
     find_cells,
+    improvement,
     probability_of_improvement,
     validate_aggregate,
 )
@@ -181,6 +182,17 @@ def test_the_vectorised_improvement_equals_rliables() -> None:
         assert probability_of_improvement(x, y) == pytest.approx(expected)
     same = np.array([[1.0], [2.0], [2.0]])
     assert probability_of_improvement(same, same) == 0.5
+
+
+def test_improvement_is_the_point_and_a_seeded_interval_and_leaves_numpys_generator_alone() -> None:
+    x, y = np.array([[0.0], [1.0], [3.0]]), np.array([[2.0], [2.0]])
+    np.random.seed(7)
+    before = np.random.get_state()[1].copy()
+    poi, (lo, hi) = improvement(x, y, reps=500)
+    assert np.array_equal(np.random.get_state()[1], before)
+    assert poi == probability_of_improvement(x, y) == pytest.approx(1 / 3)  # 2 of 6 pairs win
+    assert 0.0 <= lo < poi < hi <= 1.0
+    assert improvement(x, y, reps=500) == (poi, [lo, hi])  # seeded: the same draws again
 
 
 def test_verdicts_follow_the_ordering_and_the_interval(sweep_dir: Path) -> None:

@@ -206,6 +206,18 @@ def _claim(
     }
 
 
+def improvement(
+    x: np.ndarray, y: np.ndarray, reps: int = REPS, seed: int = 0
+) -> tuple[float, list[float]]:
+    """P(X > Y) of the per-seed scores ``x [n, 1]`` and ``y [m, 1]`` with its 95 % CI, as the
+    report's claims compute it (stratified bootstrap of ``reps`` resamples, seeded)."""
+    boot = _Bootstrap(reps, seed)
+    try:
+        return boot.improvement(x, y)
+    finally:
+        boot.close()
+
+
 def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
     """P(X > Y) of ``x [n, 1]`` and ``y [m, 1]`` (one task): the share of pairs with x > y, ties
     counting half. It equals rliable's Mann-Whitney form (``metrics.probability_of_improvement``,
