@@ -521,3 +521,32 @@ def test_shape_is_each_agents_share_of_its_groups_untolerated_formation_error() 
     torch.testing.assert_close(shape[0, :4], torch.zeros(4), atol=1e-6, rtol=0)
     torch.testing.assert_close(shape[0, 4:], torch.full((4,), -config.k_f * 0.7 / 4))
     torch.testing.assert_close(shape[1], torch.zeros(8), atol=1e-6, rtol=0)
+
+
+def test_slot_is_each_agents_own_distance_from_its_vertex_of_its_groups_template() -> None:
+    """``RewardTerms.slot``: -k_f x agent i's distance from the vertex of its rank in its team,
+    of its chosen group's template placed at the group's centre. Unlike d_HD it sees which agent
+    stands where: a square with two agents swapped is formed for R_f and the shape term, and a
+    point charges every agent its template's circumradius, not a share of it."""
+    from iamappo.env.geometry import regular_polygon
+
+    config = FMAConfig()
+    env = FMAEnv(config, num_envs=3, seed=1)
+    square = regular_polygon(4, 0.7)
+    point = torch.zeros(4, 2) + torch.tensor([-3.0, 0.0])
+    swapped = square[[2, 1, 0, 3]] + torch.tensor([3.0, 0.0])
+    env.state.p = torch.stack(
+        [
+            torch.cat([square + torch.tensor([3.0, 0.0]), point]),
+            regular_polygon(8, 0.9) + torch.tensor([1.0, -2.0]),
+            torch.cat([swapped, point]),
+        ]
+    )
+    result = env.step(torch.zeros(3, 8, 2), torch.tensor([[4] * 8, [8] * 8, [4] * 8]))
+    slot, shape = result.reward.slot, result.reward.shape
+    torch.testing.assert_close(slot[0, :4], torch.zeros(4), atol=1e-6, rtol=0)
+    torch.testing.assert_close(slot[0, 4:], torch.full((4,), -config.k_f * 0.7))
+    torch.testing.assert_close(slot[1], torch.zeros(8), atol=1e-6, rtol=0)
+    torch.testing.assert_close(shape[2, :4], torch.zeros(4), atol=1e-6, rtol=0)
+    expected = torch.tensor([1.4, 0.0, 1.4, 0.0]) * -config.k_f
+    torch.testing.assert_close(slot[2, :4], expected, atol=1e-6, rtol=0)

@@ -102,6 +102,12 @@ def test_at_reward_adds_R_at_to_R_per_env() -> None:
     heavier = at_reward("R+R_at+shape", w_at=2.0, shape_weight=3.0)(terms).sum(-1)
     torch.testing.assert_close(heavier, combined + 3.0 * terms.shape.sum(-1))
     assert torch.equal(at_reward("R+R_at", w_at=2.0, shape_weight=3.0)(terms).sum(-1), combined)
+    assert bool((terms.slot < 0).all())  # random positions: no agent on its own vertex
+    slotted = at_reward("R+R_at+shape", w_at=2.0, slot_weight=0.5)(terms)
+    torch.testing.assert_close(
+        slotted, at_reward("R+R_at+shape", w_at=2.0)(terms) + 0.5 * terms.slot
+    )
+    assert torch.equal(at_reward("R+R_at", w_at=2.0, slot_weight=0.0)(terms).sum(-1), combined)
     # +edge: R_a as if the edge (r_T = 8 m) were edge_margin closer, by hand on set radii
     torch.testing.assert_close(terms.radius, result.final_state.p.norm(dim=-1))
     radius = torch.tensor([6.4, 7.1, 7.6, 8.3, 9.0, 20.0, 0.0, 7.0]).expand(6, 8)
@@ -119,6 +125,8 @@ def test_at_reward_adds_R_at_to_R_per_env() -> None:
         FinetuneConfig(edge_margin=0.0)
     with pytest.raises(ConfigError, match="shape_weight"):
         FinetuneConfig(shape_weight=0.0)
+    with pytest.raises(ConfigError, match="slot_weight"):
+        FinetuneConfig(slot_weight=-1.0)
 
 
 def test_finetune_under_il_leaves_pi_f_untouched_and_moves_pi_s(tmp_path: Path) -> None:

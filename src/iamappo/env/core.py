@@ -122,6 +122,8 @@ class RewardTerms:
     #                      i's group of c on these positions (split readiness, reward R+split)
     shape: torch.Tensor  # [B, N] i's share of -k_f d_HD of its group: R_f without the
     #                      tolerance phi_f, which a point meets in F4 (reward R+shape)
+    slot: torch.Tensor  # [B, N] -k_f x i's distance from its own vertex: the vertex of its
+    #                     rank in its team, of its chosen group's template at the group's centre
     radius: torch.Tensor  # [B, N] ||p_i||, i's distance from the target area's centre (m)
 
     def term(self, name: str) -> torch.Tensor:
@@ -524,6 +526,13 @@ def rewards_and_events(
     choosers = choosers.clamp_min(1.0)
     agent_f = (group_f / choosers).gather(1, gid)
     agent_shape = (-config.k_f * error * present / choosers).gather(1, gid)
+    # i's own vertex (the one the scripted controller pulls it to), at its chosen group's centre
+    b, n = gid.shape
+    rows = torch.arange(b, device=gid.device).unsqueeze(-1)
+    own_centre = centre.reshape(-1, 2).index_select(0, (gid + rows * centre.shape[1]).view(-1))
+    slots = (kidx * n + torch.arange(n, device=kidx.device)).view(-1)
+    vertex = tables.slot.view(-1, 2).index_select(0, slots)
+    agent_slot = -config.k_f * norm(state.p - own_centre.view(b, n, 2) - vertex.view(b, n, 2))
     agent_e = -config.k_e * hit.to(radius.dtype)
     agent_at = (r_at / radius.shape[-1]).unsqueeze(-1).expand_as(radius)
     # split readiness: R_f of i's groups in the formations smaller than the one it holds
@@ -541,6 +550,7 @@ def rewards_and_events(
         agent=torch.stack([agent_f, agent_a, agent_e, agent_at], dim=-1),  # TERMS order
         finer=finer,
         shape=agent_shape,
+        slot=agent_slot,
         radius=radius,
     )
     events = Events(

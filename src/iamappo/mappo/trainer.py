@@ -128,6 +128,18 @@ def shaped_reward(base: RewardFn, weight: float = 1.0) -> RewardFn:
     return reward
 
 
+def slotted_reward(base: RewardFn, weight: float) -> RewardFn:
+    """``base`` plus ``weight`` x :attr:`RewardTerms.slot`, -k_f x each agent's distance from
+    its own vertex of its group's template. Each agent is charged for its own place, so one
+    agent that leaves a point gains alone, where the shape term (a max over the group) moves
+    only when every agent has (a learner's shaping: evaluation uses R)."""
+
+    def reward(terms: RewardTerms) -> torch.Tensor:
+        return base(terms) + weight * terms.slot
+
+    return reward
+
+
 def edged_reward(base: RewardFn, config: FMAConfig, margin: float) -> RewardFn:
     """``base`` plus each agent's R_a as if the target area's edge were ``margin`` metres
     closer to its centre: -k_a exp(alpha ||p_i||), capped at phi_m, for ||p_i|| > r_T -

@@ -51,6 +51,7 @@ from iamappo.mappo.trainer import (
     attracted_reward,
     edged_reward,
     shaped_reward,
+    slotted_reward,
     term_reward,
 )
 from iamappo.mappo.trainer import train as train_mappo
@@ -109,6 +110,9 @@ class FinetuneConfig(ConfigBase):
     """How much closer (m) the edge of ``R+R_at+shape+edge`` lies; unused by the others."""
     shape_weight: float = 1.0
     """Weight of the shape term in the rewards with ``shape``; unused by the others."""
+    slot_weight: float = 0.0
+    """Weight of each agent's distance from its own vertex (:attr:`RewardTerms.slot`, a
+    learner's shaping like the shape term), added to any reward; 0: none."""
     mappo: MAPPOConfig = dataclasses.field(default_factory=_default_mappo)
     """The trainer's hyperparameters (defaults: fine-tuning's, see docs/assumptions.md)."""
     select_every: int = 0
@@ -150,6 +154,7 @@ class FinetuneConfig(ConfigBase):
         self.need(self.w_at >= 0, "w_at", "must be >= 0")
         self.need(self.edge_margin > 0, "edge_margin", "must be > 0 (m)")
         self.need(self.shape_weight > 0, "shape_weight", "must be > 0")
+        self.need(self.slot_weight >= 0, "slot_weight", "must be >= 0 (0: no slot term)")
         self.need(self.select_every >= 0, "select_every", "must be >= 0 (0: no selection)")
         self.need(self.select_episodes >= 1, "select_episodes", "must be >= 1")
         self.need(
@@ -184,11 +189,23 @@ def at_reward(
     env_config: FMAConfig | None = None,
     edge_margin: float = 1.0,
     shape_weight: float = 1.0,
+    slot_weight: float = 0.0,
 ) -> RewardFn:
     """Each agent's share ``[B, N]`` of the AT reward ``reward`` (one of :data:`AT_REWARDS`):
     R + w_at R_at, R_at alone, R + w_at R_at + ``shape_weight`` x the shape term, or that + the
     edge term of ``env_config``'s area ``edge_margin`` closer (``+edge`` needs
-    ``env_config``)."""
+    ``env_config``); each plus ``slot_weight`` x the slot term where ``slot_weight`` > 0."""
+    base = _at_reward(reward, w_at, env_config, edge_margin, shape_weight)
+    return slotted_reward(base, slot_weight) if slot_weight > 0 else base
+
+
+def _at_reward(
+    reward: str,
+    w_at: float,
+    env_config: FMAConfig | None,
+    edge_margin: float,
+    shape_weight: float,
+) -> RewardFn:
     if reward == "R_at":
         return term_reward("R_at")
     attracted = attracted_reward(w_at)
@@ -277,7 +294,12 @@ def train(
         Task(
             division=rule,
             reward=at_reward(
-                config.reward, config.w_at, env_config, config.edge_margin, config.shape_weight
+                config.reward,
+                config.w_at,
+                env_config,
+                config.edge_margin,
+                config.shape_weight,
+                config.slot_weight,
             ),
         ),
         out,
