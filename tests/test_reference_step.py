@@ -237,6 +237,19 @@ def _shape(config, p, pattern) -> list[float]:
     return shares
 
 
+def _slot(config, p, pattern) -> list[float]:
+    """Per agent: -k_f times its distance from its own vertex, the vertex of its rank in its
+    team of F_c placed at the centre of the group it chose (the shaping term ``rewards.slot``)."""
+    shares = []
+    for i in range(len(p)):
+        team = _team(config, i, pattern[i])
+        cx = sum(p[j][0] for j in team) / len(team)
+        cy = sum(p[j][1] for j in team) / len(team)
+        vx, vy = _template(config, len(team))[team.index(i)]
+        shares.append(-config.k_f * _norm(p[i][0] - cx - vx, p[i][1] - cy - vy))
+    return shares
+
+
 def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> dict:
     """The spec's step, env by env; every entry is a nested list with the env axis first."""
     s = {f.name: getattr(state, f.name).tolist() for f in dataclasses.fields(state)}
@@ -287,6 +300,7 @@ def reference_step(config: FMAConfig, state: core.FMAState, action, pattern) -> 
         put("rewards.agent", shares)
         put("rewards.finer", _finer(config, p, pattern[b]))
         put("rewards.shape", _shape(config, p, pattern[b]))
+        put("rewards.slot", _slot(config, p, pattern[b]))
         put("rewards.radius", [math.hypot(x, y) for x, y in p])
         for key, value in zip(
             ("collisions", "disconnections", "out_of_area", "switches"), events, strict=True
