@@ -24,6 +24,7 @@ from iamappo.hierarchy.rules import (
     division_feature_dim,
     division_features,
     fixed_rule,
+    local_confidence,
     make_rule,
     pattern_from_confidence,
     random_rule,
@@ -253,6 +254,22 @@ def test_the_local_rule_is_the_central_rule_at_each_agents_estimate_then_aggrega
     place(env, CLUSTERS[None] * 0.1, p_e, torch.full((1, 8), 8))
     assert bool(env.obs.neighbours[0].sum(-1).eq(7).all())
     assert torch.equal(rule(env), central_rule(env))
+
+
+def test_local_confidence_from_stored_features_is_the_local_rules() -> None:
+    # mixed patterns, random moves: the rule recomputed from h_i alone, as imitate's report does
+    env = FMAEnv(FMAConfig(adversary_init_distance=(1.0, 4.0)), num_envs=16, seed=5)
+    rule, frames, expected = LocalRule(), {"o": [], "o+rule": []}, []
+    for _ in range(12):
+        pattern = torch.where(torch.rand(16, 8, generator=env.generator) < 0.5, 8, 4)
+        env.step(heuristic_policy(env, pattern), pattern)
+        expected.append(rule.confidence(env))
+        for features, stored in frames.items():
+            stored.append(division_features(env, features))
+    expected = torch.stack(expected)  # [T, B, N, K]
+    assert 0 < float(expected[..., 1].mean()) < 1  # both instructions occur
+    for stored in frames.values():
+        assert torch.equal(local_confidence(env.tables, torch.stack(stored)), expected)
 
 
 def test_o_rule_features_leave_out_heard_agents_of_another_group() -> None:

@@ -122,6 +122,12 @@ def test_agreement_report_on_hand_built_demonstrations() -> None:
     demos = Demonstrations(h=h, z=z, neighbours=neighbours[None, None])
     report = agreement_report(Constant([1.0, 0.0]), demos, tables)  # pi_f: always F8
     assert report["agreement"] == report["agreement/own"] == 6 / 8
+    # Local from h_i alone: no slot is marked heard and the pursuer sits at the origin, so each
+    # agent's own position is its centre; 0-3 (beta <= 0.43 m) say F4, 4-7 (>= 5 m) say F8, and
+    # the aggregation over 0-3 keeps F4: right for agents 4 and 5 only
+    assert report["agreement/local"] == 2 / 8
+    assert report["agreement/local/F8"] == pytest.approx(2 / 6)
+    assert report["agreement/local/F4"] == 0.0
     assert report["agreement/F8"] == 1.0 and report["agreement/F4"] == 0.0
     assert report["share/F8"] == 6 / 8 and report["share/F4"] == 2 / 8
     assert report["loss"] == pytest.approx(2 * 2 / 16)  # two agents off by 1 in both entries

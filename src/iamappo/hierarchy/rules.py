@@ -267,16 +267,37 @@ def local_beta(env: FMAEnv) -> torch.Tensor:
     fixed teammate matrix, so no message is added. When i hears its whole group the estimate is
     beta_i (up to float rounding).
     """
-    obs, tables, n = env.obs, env.tables, env.config.num_agents
-    rows = torch.arange(n, device=obs.local.device)
-    member = tables.team_weights[tables.pattern_index(env.state.pattern), rows] > 0  # [B, N, N]
-    heard = off_diagonal(member) & obs.local_mask  # [B, N, N-1]
-    slots = obs.local[..., OWN_DIM:].unflatten(-1, (n - 1, SLOT_DIM))[..., OWN_P]  # p_j
-    dtype = obs.local.dtype
+    return beta_estimate(env.tables, env.obs.local, env.obs.local_mask, env.state.pattern)
+
+
+def beta_estimate(
+    tables: Tables, local: torch.Tensor, local_mask: torch.Tensor, pattern: torch.Tensor
+) -> torch.Tensor:
+    """:func:`local_beta` ``[B, N, 2]`` from o_i ``local [B, N, OWN_DIM + SLOT_DIM (N - 1)]``,
+    its slot mask ``[B, N, N - 1]`` (bool) and the pattern each agent holds ``[B, N]``."""
+    n = pattern.shape[-1]
+    rows = torch.arange(n, device=local.device)
+    member = tables.team_weights[tables.pattern_index(pattern), rows] > 0  # [B, N, N]
+    heard = off_diagonal(member) & local_mask  # [B, N, N-1]
+    slots = local[..., OWN_DIM:].unflatten(-1, (n - 1, SLOT_DIM))[..., OWN_P]  # p_j
+    dtype = local.dtype
     count = 1 + heard.sum(-1, keepdim=True).to(dtype)
-    centre = (obs.local[..., OWN_P] + (slots * heard.unsqueeze(-1).to(dtype)).sum(-2)) / count
-    beta = torch.linalg.vector_norm(centre - obs.local[..., OWN_PE], dim=-1, keepdim=True)
+    centre = (local[..., OWN_P] + (slots * heard.unsqueeze(-1).to(dtype)).sum(-2)) / count
+    beta = torch.linalg.vector_norm(centre - local[..., OWN_PE], dim=-1, keepdim=True)
     return torch.cat([beta, count / member.sum(-1, keepdim=True).to(dtype)], dim=-1)
+
+
+def local_confidence(tables: Tables, h: torch.Tensor) -> torch.Tensor:
+    """:class:`LocalRule`'s hat z ``[..., N, K]`` from stored inputs h_i ``[..., N, F]`` of
+    :func:`division_features` (either set): the central rule's instruction at agent i's own
+    estimate of beta_i, computed from the o_i, slot mask and pattern that h_i begins with."""
+    *lead, n, f = h.shape
+    flat = h.reshape(-1, n, f)
+    o_dim, k = OWN_DIM + SLOT_DIM * (n - 1), tables.formations.numel()
+    local, mask = flat[..., :o_dim], flat[..., o_dim : o_dim + n - 1] > 0.5
+    pattern = tables.formations[flat[..., o_dim + n - 1 : o_dim + n - 1 + k].argmax(-1)]
+    beta = beta_estimate(tables, local, mask, pattern)[..., 0]
+    return instruction_from_beta(tables, beta).reshape(*lead, n, k)
 
 
 def division_features(env: FMAEnv, features: str = "o") -> torch.Tensor:

@@ -53,6 +53,7 @@ from iamappo.hierarchy.rules import (
     central_confidence,
     division_feature_dim,
     division_features,
+    local_confidence,
     pattern_from_confidence,
 )
 from iamappo.stages import distill
@@ -192,28 +193,38 @@ def agreement_report(
     Keys: ``loss`` (MSE of hat z to z); ``agreement`` (fraction of agent-steps where pi_f's
     pattern after aggregation equals the central rule's) and ``agreement/F{c}`` (the same among
     agent-steps where the central rule says c); ``agreement/own`` (argmax of hat z_i alone,
-    before aggregation); ``share/F{c}`` (how often it says c);
+    before aggregation); ``agreement/local`` and ``agreement/local/F{c}`` (the same for the
+    no-network baseline :class:`~iamappo.hierarchy.rules.LocalRule`, the central rule at each
+    agent's own estimate of beta with the same communication: what pi_f's imitation is measured
+    against); ``share/F{c}`` (how often it says c);
     ``lost/pi_f`` and ``lost/central`` (fraction of agent-steps with at least one teammate beyond
     delta_com under pi_f's or the central rule's pattern) and ``lost_slots/...`` (teammates
     beyond delta_com per agent-step). NaN where a pattern never occurs.
     """
-    losses, chosen, alone = [], [], []
+    losses, chosen, alone, local = [], [], [], []
     for h, neighbours, z in zip(demos.h, demos.neighbours, demos.z, strict=True):  # over T
         z_hat, pattern = decide(pi_f, tables, h, neighbours)
         losses.append(torch.nn.functional.mse_loss(z_hat, z))
         chosen.append(pattern)
         alone.append(pattern_from_confidence(tables, z_hat))
+        phi_local = aggregate_confidence(local_confidence(tables, h), neighbours)
+        local.append(pattern_from_confidence(tables, phi_local))
     mine = torch.stack(chosen)
     central = pattern_from_confidence(tables, demos.z)
     agree = (mine == central).float()
+    agree_local = (torch.stack(local) == central).float()
     out = {
         "loss": float(torch.stack(losses).mean()),
         "agreement": float(agree.mean()),
         "agreement/own": float((torch.stack(alone) == central).float().mean()),
+        "agreement/local": float(agree_local.mean()),
     }
     for c in tables.formations.tolist():
         said = central == c
         out[f"agreement/F{c}"] = float(agree[said].mean()) if bool(said.any()) else math.nan
+        out[f"agreement/local/F{c}"] = (
+            float(agree_local[said].mean()) if bool(said.any()) else math.nan
+        )
         out[f"share/F{c}"] = float(said.float().mean())
     for name, pattern in (("pi_f", mine), ("central", central)):
         lost = lost_teammates(tables, pattern, demos.h, demos.neighbours)
