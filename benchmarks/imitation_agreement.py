@@ -24,10 +24,9 @@ import numpy as np
 import torch
 
 from iamappo.evaluation.aggregate import improvement
+from iamappo.pipeline.presets import EVAL_SEED
 from iamappo.pipeline.sweep import parse_seeds
 from iamappo.stages import imitate
-
-EVAL_SEED = 12345
 
 
 def main() -> None:

@@ -287,13 +287,18 @@ def beta_estimate(
     return torch.cat([beta, count / member.sum(-1, keepdim=True).to(dtype)], dim=-1)
 
 
+def _o_dim(others: int) -> int:
+    """Width of o_i (``obs.local``) with ``others`` = N - 1 slots: own info, then (p_j, v_j)."""
+    return OWN_DIM + SLOT_DIM * others
+
+
 def local_confidence(tables: Tables, h: torch.Tensor) -> torch.Tensor:
     """:class:`LocalRule`'s hat z ``[..., N, K]`` from stored inputs h_i ``[..., N, F]`` of
     :func:`division_features` (either set): the central rule's instruction at agent i's own
     estimate of beta_i, computed from the o_i, slot mask and pattern that h_i begins with."""
     *lead, n, f = h.shape
     flat = h.reshape(-1, n, f)
-    o_dim, k = OWN_DIM + SLOT_DIM * (n - 1), tables.formations.numel()
+    o_dim, k = _o_dim(n - 1), tables.formations.numel()
     local, mask = flat[..., :o_dim], flat[..., o_dim : o_dim + n - 1] > 0.5
     pattern = tables.formations[flat[..., o_dim + n - 1 : o_dim + n - 1 + k].argmax(-1)]
     beta = beta_estimate(tables, local, mask, pattern)[..., 0]
@@ -329,8 +334,7 @@ def division_feature_dim(num_agents: int, num_formations: int, features: str = "
     (beta_i, share heard) and its one-hot instruction."""
     _check_features(features)
     extra = num_formations + 2 if features == "o+rule" else 0
-    o_i = OWN_DIM + SLOT_DIM * (num_agents - 1)
-    return o_i + (num_agents - 1) + num_formations + extra
+    return _o_dim(num_agents - 1) + (num_agents - 1) + num_formations + extra
 
 
 def aggregate_confidence(z: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
@@ -377,7 +381,7 @@ class DivisionPolicy(nn.Module):
                 f"in_dim={in_dim} is not the width of h_i for features={features!r} and "
                 f"{num_formations} formations (see division_feature_dim)"
             )
-        self.o_dim = OWN_DIM + SLOT_DIM * others
+        self.o_dim = _o_dim(others)
         self.obs_norm = RunningMeanStd((in_dim,))
         self.net = MLP(in_dim, hidden, num_formations, out_gain=0.01)
 
